@@ -90,7 +90,10 @@ def _full_silhouette(
     # Inside the image, use the renderer's own amodal mask so counts and written masks agree exactly.
     iu0, iv0 = max(0, u0), max(0, v0)
     iu1, iv1 = min(width, u1), min(height, v1)
-    big[iv0 - v0 : iv1 - v0, iu0 - u0 : iu1 - u0] = amodal_in_image[iv0:iv1, iu0:iu1]
+    if iu0 < iu1 and iv0 < iv1:
+        # A window wholly off the image (an object beside or below it) shares no pixel with it:
+        # clipped bounds would then be reversed and the slices below of different lengths.
+        big[iv0 - v0 : iv1 - v0, iu0 - u0 : iu1 - u0] = amodal_in_image[iv0:iv1, iu0:iu1]
     # pixels of the image outside the window cannot be covered (the window holds the projection)
     return _count(big), bbox_xywh(big, (u0, v0))
 
