@@ -88,6 +88,11 @@ def synth_command(
         None, "--workers", help="Processes rendering scenes in parallel (default 1)."
     ),
     config: Path | None = typer.Option(None, "--config", help="YAML/JSON file of SynthConfig settings."),
+    overwrite: bool = typer.Option(
+        False,
+        "--overwrite",
+        help="Replace the dataset's models/camera when they differ, and scenes of another configuration.",
+    ),
 ) -> None:
     """Render a synthetic BOP dataset: objects on a table, clutter, occlusion, random light, backgrounds."""
     console = Console(stderr=True)
@@ -105,7 +110,7 @@ def synth_command(
             workers=workers,
             config=config,
         )
-        stats = generate_dataset_stats(out, cfg, show_progress=True)
+        stats = generate_dataset_stats(out, cfg, show_progress=True, overwrite=overwrite)
     except InputError as e:
         console.print(f"[red]error:[/] {e}", highlight=False)
         raise typer.Exit(code=2) from None

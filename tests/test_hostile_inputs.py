@@ -1,0 +1,168 @@
+"""The hostile-input list of issue 10, kept so that it stays fixed.
+
+Each case is something a hostile but realistic user does; each checks the outcome and, for a
+refusal, the message (one line, naming the file, field or argument). ``CASES`` counts them.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from eprogdr.bop.dataset import BopDataset, read_test_targets
+from eprogdr.cli import app as eprogdr_app
+from eprogdr.errors import InputError
+from eprogdr.synth import SynthConfig, generate_dataset
+
+runner = CliRunner()
+
+
+def _flat(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _tiny(**kw) -> SynthConfig:
+    base = dict(
+        split="test",
+        n_scenes=1,
+        views=2,
+        width=48,
+        height=36,
+        seed=1,
+        object_ids=(3, 6),
+        objects_per_scene=(2, 2),
+        distractors_per_scene=(0, 0),
+    )
+    base.update(kw)
+    return SynthConfig(**base)
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+# ---------------------------------------------------------------------------------------------
+# eprogdr synth into an existing dataset
+
+
+@pytest.fixture(scope="module")
+def synth_test_split(tmp_path_factory) -> Path:
+    return generate_dataset(tmp_path_factory.mktemp("synth") / "ds", _tiny(), show_progress=False)
+
+
+def _copy(src: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "ds"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_synth_other_split_same_models_appends_and_keeps_files(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    before = _tree(ds)
+    generate_dataset(ds, _tiny(split="train_pbr", images_per_scene=1), show_progress=False)
+    after = _tree(ds)
+    assert all(after[k] == v for k, v in before.items() if k != "dataset_info.md")
+    info = (ds / "dataset_info.md").read_text()
+    assert "split `test`" in info and "split `train_pbr`" in info
+    assert BopDataset(ds).splits() == ["test", "train_pbr"]
+
+
+def test_synth_other_models_are_refused_and_nothing_is_written(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    before = _tree(ds)
+    with pytest.raises(InputError) as e:
+        generate_dataset(ds, _tiny(split="train_pbr", object_ids=(1, 2)), show_progress=False)
+    msg = str(e.value)
+    assert str(ds / "models") in msg and "other models" in msg and "--overwrite" in msg and "\n" not in msg
+    assert _tree(ds) == before and not (ds / "train_pbr").exists()
+
+
+def test_synth_other_models_with_overwrite_replace_them(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    generate_dataset(
+        ds, _tiny(split="train_pbr", images_per_scene=1, object_ids=(1,)), show_progress=False, overwrite=True
+    )
+    assert sorted(BopDataset(ds).models()) == [1]
+
+
+def test_synth_other_camera_is_refused(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    with pytest.raises(InputError) as e:
+        generate_dataset(ds, _tiny(split="train_pbr", width=64), show_progress=False)
+    assert str(ds / "camera.json") in str(e.value) and "--overwrite" in str(e.value)
+
+
+def test_synth_targets_cover_every_scene_on_disk(tmp_path):
+    ds = generate_dataset(tmp_path / "ds", _tiny(n_scenes=2), show_progress=False)
+    full = read_test_targets(ds / "test_targets_bop19.json")
+    generate_dataset(ds, _tiny(n_scenes=1), show_progress=False)  # fewer --scenes: nothing shrinks
+    assert read_test_targets(ds / "test_targets_bop19.json") == full
+    assert {t.scene_id for t in full} == {0, 1}
+
+
+def test_synth_into_a_real_bop_layout_keeps_its_scenes_and_targets(synth_test_split, tmp_path):
+    # A real BOP test split: scene 000002 not made by the generator, with its own target selection.
+    ds = _copy(synth_test_split, tmp_path)
+    shutil.move(ds / "test" / "000000", ds / "test" / "000002")
+    (ds / "test" / "000002" / ".synth_scene.json").unlink()
+    real_targets = [{"im_id": 1, "inst_count": 1, "obj_id": 3, "scene_id": 2}]
+    (ds / "test_targets_bop19.json").write_text(json.dumps(real_targets))
+    real_scene = _tree(ds / "test" / "000002")
+    generate_dataset(ds, _tiny(n_scenes=2), show_progress=False)
+    targets = read_test_targets(ds / "test_targets_bop19.json")
+    assert [t for t in targets if t.scene_id == 2] == read_test_targets_from(real_targets)
+    assert {t.scene_id for t in targets} == {0, 1, 2}
+    assert _tree(ds / "test" / "000002") == real_scene
+    assert BopDataset(ds).scene_ids("test") == [0, 1, 2]
+
+
+def read_test_targets_from(rows):
+    from eprogdr.bop.records import TestTarget
+
+    return [TestTarget(r["scene_id"], r["im_id"], r["obj_id"], r["inst_count"]) for r in rows]
+
+
+def test_synth_foreign_scene_in_the_range_is_refused_and_kept(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    (ds / "test" / "000000" / ".synth_scene.json").unlink()
+    with pytest.raises(InputError) as e:
+        generate_dataset(ds, _tiny(), show_progress=False, overwrite=True)
+    assert str(ds / "test" / "000000") in str(e.value) and "not completed by the synthetic generator" in str(
+        e.value
+    )
+
+
+def test_synth_overwrite_renders_a_scene_of_another_configuration_again(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    with pytest.raises(InputError, match="different configuration"):
+        generate_dataset(ds, _tiny(seed=5), show_progress=False)
+    generate_dataset(ds, _tiny(seed=5), show_progress=False, overwrite=True)
+    fresh = generate_dataset(tmp_path / "fresh", _tiny(seed=5), show_progress=False)
+    assert _tree(ds / "test") == _tree(fresh / "test")
+
+
+def test_synth_cli_overwrite_flag_and_exit_2(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    args = ["synth", str(ds), "--split", "train_pbr", "--objects", "1", "--width", "48", "--height", "36"]
+    res = runner.invoke(eprogdr_app, args)
+    assert res.exit_code == 2 and "other models" in _flat(res.output)
+    res = runner.invoke(eprogdr_app, [*args, "--scenes", "1", "--images-per-scene", "1", "--overwrite"])
+    assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize(
+    ("scenes", "expected"),
+    [("100000000", "GiB free"), ("1e8", "parse string as an integer"), ("2000000", "six digits")],
+)
+def test_synth_size_bounds_refused_fast_with_the_estimate(tmp_path, scenes, expected):
+    size = ["--width", "8", "--height", "8", "--views", "1"] if scenes == "2000000" else []
+    res = runner.invoke(eprogdr_app, ["synth", str(tmp_path / "big"), "--scenes", scenes, *size])
+    assert res.exit_code == 2
+    out = _flat(res.output)
+    assert "--scenes" in out and expected in out
+    assert not (tmp_path / "big").exists()
