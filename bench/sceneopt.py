@@ -48,17 +48,23 @@ from rich.table import Table  # noqa: E402
 
 from eprogdr.bop.dataset import BopDataset  # noqa: E402
 from eprogdr.bop.results import PoseEstimate  # noqa: E402
-from eprogdr.geometry import invert_pose, make_pose, rotation_angle, se3_exp, so3_exp  # noqa: E402
+from eprogdr.geometry import (  # noqa: E402
+    bbox_corners,  # noqa: E402
+    invert_pose,
+    make_pose,
+    rotation_angle,
+    se3_exp,
+    so3_exp,
+)
 from eprogdr.metrics.evaluate import evaluate  # noqa: E402
+from eprogdr.simulate import SimulatorConfig, simulate_distributions  # noqa: E402
 from eprogdr.synth import SynthConfig, generate_dataset  # noqa: E402
 from eprogdr.synth.cameras import look_at  # noqa: E402
-from sceneopt.export import scene_to_pose_estimates  # noqa: E402
-from sceneopt.initialization import align_to_priors  # noqa: E402
+from sceneopt.frontend.initialization import align_to_priors  # noqa: E402
+from sceneopt.graph.solver import SceneSolverOptions, solve_scene  # noqa: E402
+from sceneopt.outputs.export import scene_to_pose_estimates  # noqa: E402
 from sceneopt.pipeline import PipelineOptions, build_problems, optimize_scenes  # noqa: E402
 from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View  # noqa: E402
-from sceneopt.simulate import SimulatorConfig, simulate_distributions  # noqa: E402
-from sceneopt.solver import SolverOptions, solve_scene  # noqa: E402
-from sceneopt.symmetric_distance import bbox_corners  # noqa: E402
 
 console = Console(width=170)
 
@@ -331,8 +337,8 @@ def scaling(args) -> list[dict]:
     sizes = [int(x) for x in args.scaling_views.split(",")]
     problems = {v: scaling_problem(v, args.scaling_objects, seed=args.seed) for v in sizes}
     configs = (
-        ("solve", SolverOptions(compute_covariances=False, record_iterations=False)),
-        ("solve + marginals", SolverOptions()),
+        ("solve", SceneSolverOptions(compute_covariances=False, record_iterations=False)),
+        ("solve + marginals", SceneSolverOptions()),
     )
     best = {(v, label): (math.inf, math.inf) for v in sizes for label, _ in configs}
     # Repeats interleave the sizes, so a burst of load from another process on this shared machine
@@ -348,7 +354,7 @@ def scaling(args) -> list[dict]:
     rows = []
     for v in sizes:
         problem, T_wc = problems[v]
-        est = solve_scene(problem, method="max-sum", options=SolverOptions())
+        est = solve_scene(problem, method="max-sum", options=SceneSolverOptions())
         # A solve that converged to a wrong minimum (cameras thrown into their outliers' basin)
         # is not a valid timing: report the worst camera against the ground truth.
         cam_err = max(

@@ -10,11 +10,11 @@ from pathlib import Path
 
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.metrics.evaluate import evaluate
+from eprogdr.simulate import SimulatorConfig, simulate_distributions
 from eprogdr.synth import SynthConfig, generate_dataset
-from sceneopt.export import save_scene_json, scene_to_pose_estimates
+from sceneopt.outputs.export import save_scene_json, scene_to_pose_estimates
+from sceneopt.outputs.viz import save_scenes_rrd
 from sceneopt.pipeline import build_problems, optimize_scenes
-from sceneopt.simulate import SimulatorConfig, simulate_distributions
-from sceneopt.viz import save_scenes_rrd
 
 
 def main(out: Path) -> None:

@@ -1,27 +1,74 @@
 """sceneopt: multi-view scene optimization over pose distributions with GTSAM mixture factors.
 
-The main entry points (see ``docs/sceneopt.md`` and ``docs/sceneopt_solver.md``):
+The layers, one sub-package each:
 
-- ``build_problems`` / ``optimize_scenes``: from a BOP dataset and pose distributions to solved scenes;
-- ``solve_scene`` (batch) and ``IncrementalScene`` (iSAM2: add a view, get the updated scene);
-- ``SceneProblem`` in, ``SceneEstimate`` out; ``save_scene_json`` / ``load_scene_json``;
-- ``simulate_distributions``: distributions from a dataset's ground truth with a seeded error model;
-- ``save_scenes_rrd``: the rerun recording.
+- ``sceneopt.frontend``: mixture components, association, RANSAC, initialisation, re-association,
+  problem building (numpy/scipy only);
+- ``sceneopt.graph``: mixture factors, the graph layout, Levenberg-Marquardt, iSAM2, the solvers
+  (gtsam);
+- ``sceneopt.outputs``: scene.json / results.csv export, the rerun recording, the summary report;
+- ``sceneopt.pipeline`` runs them in order; ``sceneopt.cli`` is the command line.
+
+The main entry points (see ``docs/sceneopt.md`` and ``docs/sceneopt_solver.md``) are importable from
+here; each is loaded on first use, so ``import sceneopt`` loads neither gtsam nor rerun.
 """
 
-from sceneopt.export import load_scene_json as load_scene_json
-from sceneopt.export import save_scene_json as save_scene_json
-from sceneopt.export import scene_to_pose_estimates as scene_to_pose_estimates
-from sceneopt.incremental import IncrementalScene as IncrementalScene
-from sceneopt.pipeline import PipelineOptions as PipelineOptions
-from sceneopt.pipeline import build_problems as build_problems
-from sceneopt.pipeline import optimize_scenes as optimize_scenes
-from sceneopt.problem import SceneProblem as SceneProblem
-from sceneopt.scene import SceneEstimate as SceneEstimate
-from sceneopt.simulate import SimulatorConfig as SimulatorConfig
-from sceneopt.simulate import simulate_distributions as simulate_distributions
-from sceneopt.solver import SolverOptions as SolverOptions
-from sceneopt.solver import solve_scene as solve_scene
-from sceneopt.viz import save_scenes_rrd as save_scenes_rrd
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    "load_scene_json": "sceneopt.outputs.export",
+    "save_scene_json": "sceneopt.outputs.export",
+    "scene_to_pose_estimates": "sceneopt.outputs.export",
+    "IncrementalScene": "sceneopt.graph.incremental",
+    "PipelineOptions": "sceneopt.pipeline",
+    "build_problems": "sceneopt.pipeline",
+    "optimize_scenes": "sceneopt.pipeline",
+    "distributions_from_source": "sceneopt.pipeline",
+    "SceneProblem": "sceneopt.problem",
+    "SceneEstimate": "sceneopt.scene",
+    "SceneSolverOptions": "sceneopt.graph.solver",
+    "solve_scene": "sceneopt.graph.solver",
+    "save_scenes_rrd": "sceneopt.outputs.viz",
+}
+
+__all__ = [
+    "IncrementalScene",
+    "PipelineOptions",
+    "SceneEstimate",
+    "SceneProblem",
+    "SceneSolverOptions",
+    "build_problems",
+    "distributions_from_source",
+    "load_scene_json",
+    "optimize_scenes",
+    "save_scene_json",
+    "save_scenes_rrd",
+    "scene_to_pose_estimates",
+    "solve_scene",
+]
+
+if TYPE_CHECKING:
+    from sceneopt.graph.incremental import IncrementalScene
+    from sceneopt.graph.solver import SceneSolverOptions, solve_scene
+    from sceneopt.outputs.export import load_scene_json, save_scene_json, scene_to_pose_estimates
+    from sceneopt.outputs.viz import save_scenes_rrd
+    from sceneopt.pipeline import PipelineOptions, build_problems, distributions_from_source, optimize_scenes
+    from sceneopt.problem import SceneProblem
+    from sceneopt.scene import SceneEstimate
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'sceneopt' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])

@@ -9,15 +9,12 @@ file/field and exits with status 2.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import time
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from eprogdr.errors import InputError
 
@@ -101,7 +98,8 @@ def _optimize(
 ) -> None:
     from eprogdr.bop.results import write_results_csv
     from eprogdr.distribution import load_distributions
-    from sceneopt.export import save_scene_json, scene_to_pose_estimates
+    from sceneopt.outputs.export import save_scene_json, scene_to_pose_estimates
+    from sceneopt.outputs.report import print_summary
     from sceneopt.pipeline import CAMERA_MODES, PipelineOptions, build_problems, optimize_scenes
 
     if cameras not in CAMERA_MODES:
@@ -128,14 +126,9 @@ def _optimize(
         unknown = sorted(set(scene_ids) - set(ds.scene_ids(split)))
         if unknown:
             raise InputError(f"scenes {unknown} are not in split {split!r}", field="--scene-ids")
-    # Validate everything before the first solve, so bad input fails fast.
-    from sceneopt.pipeline import validate_detections
-
-    validate_detections(ds, split, dets, ds.models(), dist_path)
     wanted = sorted(
         {d.scene_id for d in dets} if scene_ids is None else set(scene_ids) & {d.scene_id for d in dets}
     )
-    solved = []
     with Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -144,17 +137,23 @@ def _optimize(
         console=_err,
         transient=False,
     ) as progress:
-        task = progress.add_task(f"{method} ({cameras} cameras)", total=len(wanted))
-        for sid in wanted:
-            progress.update(task, description=f"{method} ({cameras} cameras): scene {sid}")
-            t0 = time.perf_counter()
-            problems, reports = build_problems(
-                ds, split, dets, cameras, options, source=dist_path, scene_ids=[sid]
-            )
-            built = time.perf_counter() - t0
-            for s in optimize_scenes(problems, reports, method=method, options=options):
-                solved.append(dataclasses.replace(s, seconds=s.seconds + built))
-            progress.advance(task)
+        # Every problem is built (and the input validated) once, before the first solve, so bad
+        # input fails fast; then each scene is solved.
+        build = progress.add_task("building problems", total=len(wanted))
+        problems, reports = build_problems(
+            ds,
+            split,
+            dets,
+            cameras,
+            options,
+            source=dist_path,
+            scene_ids=wanted,
+            progress=lambda _r: progress.advance(build),
+        )
+        task = progress.add_task(f"{method} ({cameras} cameras)", total=len(problems))
+        solved = optimize_scenes(
+            problems, reports, method=method, options=options, progress=lambda _s: progress.advance(task)
+        )
     out.mkdir(parents=True, exist_ok=True)
     save_scene_json(out / "scene.json", [s.estimate for s in solved])
     rows = []
@@ -163,40 +162,10 @@ def _optimize(
         rows.extend(scene_to_pose_estimates(s.estimate, s.problem, time=per_image))
     write_results_csv(out / "results.csv", rows)
     if rrd:
-        from sceneopt.viz import save_scenes_rrd
+        from sceneopt.outputs.viz import save_scenes_rrd
 
         save_scenes_rrd(out / "scene.rrd", [(s.problem, s.estimate) for s in solved], models=ds.models())
-    _summary(solved, out, rrd)
-
-
-def _summary(solved, out: Path, rrd: bool) -> None:
-    table = Table(title="sceneopt: scenes")
-    # Short headers: the table must fit an 80-column terminal; the caption spells them out.
-    table.caption = (
-        "dets: detections; groups: view groups; skipped: views without detections; "
-        "-/+: detections detached/attached by re-association; s: seconds"
-    )
-    for col in ("scene", "views", "dets", "objects", "groups", "skipped", "-/+", "error", "s"):
-        table.add_column(col, justify="right", no_wrap=True)
-    for s in solved:
-        r, e = s.report, s.estimate
-        table.add_row(
-            str(r.scene_id),
-            str(r.n_views),
-            str(r.n_detections),
-            str(len(e.objects)),
-            str(len(e.view_groups)),
-            ",".join(map(str, r.skipped_views)) or "-",
-            f"-{r.detached}/+{r.attached}",
-            f"{e.final_error:.4g}",
-            f"{s.seconds:.2f}",
-        )
-    _out.print(table)
-    for s in solved:
-        for msg in s.report.messages:
-            _out.print(f"[yellow]note:[/] {msg}", highlight=False)
-    files = ["scene.json", "results.csv"] + (["scene.rrd"] if rrd else [])
-    _out.print(f"wrote {', '.join(str(out / f) for f in files)}", highlight=False)
+    print_summary(_out, solved, out, rrd)
 
 
 @app.command()
@@ -214,7 +183,8 @@ def simulate(
     """Write simulated pose distributions for every image of a split."""
     try:
         from eprogdr.distribution import save_distributions
-        from sceneopt.simulate import SimulatorConfig, simulate_distributions
+        from eprogdr.simulate import Simulator, SimulatorConfig
+        from sceneopt.pipeline import distributions_from_source
 
         cfg = SimulatorConfig.from_file(config) if config is not None else SimulatorConfig.preset(preset)
         ds = _open_dataset(dataset)
@@ -222,7 +192,12 @@ def simulate(
             raise InputError(
                 f"no split {split!r} in the dataset (has {ds.splits()})", path=dataset, field="--split"
             )
-        dets = simulate_distributions(ds, split, cfg, seed=seed, scene_ids=_scene_ids(scene_ids))
+        wanted = _scene_ids(scene_ids)
+        unknown = sorted(set(wanted or ()) - set(ds.scene_ids(split)))
+        if unknown:
+            raise InputError(f"scenes {unknown} are not in split {split!r}", field="--scene-ids")
+        source = Simulator(ds.models(), cfg, seed=seed, image_size=ds.image_size)
+        dets = distributions_from_source(ds, split, source, scene_ids=wanted)
         save_distributions(out, dets)
     except InputError as exc:
         _fail(exc)
@@ -236,7 +211,7 @@ def view(
     web_port: int = typer.Option(9090, "--web-port", help="HTTP port of the web viewer (with --web)."),
 ) -> None:
     """Open a scene recording in the rerun viewer (native window, or the web viewer on 127.0.0.1)."""
-    from sceneopt.viz import open_viewer, serve_web_viewer
+    from sceneopt.outputs.viz import open_viewer, serve_web_viewer
 
     if not recording.is_file():
         _fail(InputError("recording not found", path=recording))

@@ -1,7 +1,7 @@
 """The input of the multi-view solver: views, detections as mixtures, object hypotheses.
 
-A :class:`SceneProblem` is what association/initialisation (``sceneopt.association``,
-``sceneopt.ransac``) hands to the solver (``sceneopt.solver``). Poses in metres; every
+A :class:`SceneProblem` is what association/initialisation (``sceneopt.frontend.association``,
+``sceneopt.frontend.ransac``) hands to the solver (``sceneopt.graph.solver``). Poses in metres; every
 covariance is of ``ξ = [ω, v]`` in GTSAM's right convention ``T · Exp(ξ)``.
 """
 

@@ -1,7 +1,7 @@
 """Small synthetic :class:`SceneProblem` s with known ground truth, built directly as mixtures.
 
 Used by the solver-core tests; the
-image-level simulator of the project is ``sceneopt.simulate``. Cameras sit on a ring looking at
+image-level simulator of the project is ``eprogdr.simulate``. Cameras sit on a ring looking at
 the scene centre (OpenCV axes); objects are scattered near the centre. Each detection gets one
 component at the true ``T_cam_obj`` (optionally perturbed) plus ``n_components − 1`` wrong modes
 (large rotations / depth errors), and the usual outlier component.

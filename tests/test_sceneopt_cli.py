@@ -15,7 +15,7 @@ from eprogdr.distribution import load_distributions, save_distributions
 from eprogdr.errors import InputError
 from eprogdr.metrics.evaluate import evaluate
 from sceneopt.cli import app
-from sceneopt.export import load_scene_json, save_scene_json
+from sceneopt.outputs.export import load_scene_json, save_scene_json
 
 runner = CliRunner()
 

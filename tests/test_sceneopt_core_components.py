@@ -7,9 +7,9 @@ import pytest
 
 from eprogdr.distribution import PoseDistribution
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, make_pose, se3_exp, se3_log, so3_exp
-from sceneopt.components import ComponentOptions, compress_distribution, make_detection
-from sceneopt.symmetric_distance import bbox_corners, symmetric_distance
+from eprogdr.geometry import bbox_corners, invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from sceneopt.frontend.components import ComponentOptions, compress_distribution, make_detection
+from sceneopt.frontend.symmetric_distance import symmetric_distance
 
 CORNERS = bbox_corners(np.array([-0.04, -0.04, -0.08]), np.array([0.08, 0.08, 0.16]))
 MODE = make_pose(so3_exp(np.array([0.3, -0.2, 0.5])), np.array([0.05, -0.02, 0.8]))

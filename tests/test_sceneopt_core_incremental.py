@@ -7,8 +7,8 @@ import pytest
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose, se3_log
-from sceneopt.incremental import IncrementalOptions, IncrementalScene
-from sceneopt.solver import solve_scene
+from sceneopt.graph.incremental import IncrementalOptions, IncrementalScene
+from sceneopt.graph.solver import solve_scene
 from sceneopt.toy_problem import toy_scene
 
 

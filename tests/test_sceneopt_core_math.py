@@ -7,12 +7,18 @@ import numpy as np
 import pytest
 
 from eprogdr.geometry import se3_exp
-from sceneopt.factors.custom_mixture import mixture_custom_factor
-from sceneopt.factors.max_mixture import max_mixture_factor
-from sceneopt.factors.max_sum import max_sum_factor
-from sceneopt.factors.mixture_math import DAMPING_D, between_errors, mixture_nll, mixture_residual, whiten
-from sceneopt.factors.mixture_model import DetectionMixture, stack_mixtures
-from sceneopt.factors.se3_jacobians import pose_log, se3_right_jacobian, se3_right_jacobian_inverse
+from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
+from sceneopt.graph.factors.max_mixture import max_mixture_factor
+from sceneopt.graph.factors.max_sum import max_sum_factor
+from sceneopt.graph.factors.mixture_math import (
+    DAMPING_D,
+    between_errors,
+    mixture_nll,
+    mixture_residual,
+    whiten,
+)
+from sceneopt.graph.factors.mixture_model import DetectionMixture, stack_mixtures
+from sceneopt.graph.factors.se3_jacobians import pose_log, se3_right_jacobian, se3_right_jacobian_inverse
 
 C, O = gtsam.symbol("c", 0), gtsam.symbol("o", 0)
 

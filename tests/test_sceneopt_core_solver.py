@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, make_pose, se3_exp, se3_log, so3_exp
-from sceneopt.estimate_report import marginal_covariances
+from eprogdr.geometry import bbox_corners, invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from sceneopt.frontend.symmetric_distance import symmetric_distance
+from sceneopt.graph.estimate_report import marginal_covariances
+from sceneopt.graph.solver import SceneSolverOptions, solve_scene
 from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
-from sceneopt.solver import SolverOptions, solve_scene
-from sceneopt.symmetric_distance import bbox_corners, symmetric_distance
 from sceneopt.toy_problem import look_at, toy_scene
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -43,7 +43,7 @@ def _max_errors(scene, est) -> tuple[float, float]:
 )
 def test_noise_free_distributions_recover_ground_truth(cameras, method, backend):
     scene = toy_scene(4, 3, 2 if method == "hybrid" else 1, cameras=cameras, seed=1)
-    est = solve_scene(scene.problem, method, SolverOptions(backend=backend))
+    est = solve_scene(scene.problem, method, SceneSolverOptions(backend=backend))
     eo, ec = _max_errors(scene, est)
     assert eo < 1e-6 and ec < 1e-6
     assert est.method == method and len(est.objects) == 3 and len(est.cameras) == 4
@@ -130,8 +130,8 @@ def test_hybrid_and_max_sum_agree_on_mode_assignments(seed, cameras):
 @pytest.mark.parametrize("method", ["max-sum", "max"])
 def test_vectorized_and_gtsam_custom_factor_backends_agree(cameras, method):
     scene = toy_scene(4, 3, 3, cameras=cameras, measurement_noise=True, seed=4)
-    a = solve_scene(scene.problem, method, SolverOptions(backend="vectorized"))
-    b = solve_scene(scene.problem, method, SolverOptions(backend="gtsam"))
+    a = solve_scene(scene.problem, method, SceneSolverOptions(backend="vectorized"))
+    b = solve_scene(scene.problem, method, SceneSolverOptions(backend="gtsam"))
     assert np.isclose(a.final_error, b.final_error, rtol=1e-9)
     for x, y in zip(a.objects + a.cameras, b.objects + b.cameras, strict=True):
         pose = (x.T_world_obj, y.T_world_obj) if hasattr(x, "T_world_obj") else (x.T_world_cam, y.T_world_cam)
@@ -244,7 +244,7 @@ def test_non_spd_camera_prior_covariance_is_rejected():
 def test_hybrid_refuses_too_many_joint_modes():
     prob = toy_scene(6, 1, 4).problem  # 5 components (4 + outlier) in 6 views: 5^6 = 15625 modes
     with pytest.raises(InputError, match=r"method: object 0 \(obj_id 1\): .* 15625 joint modes .*limit 1000"):
-        solve_scene(prob, "hybrid", SolverOptions(max_hybrid_modes=1000))
+        solve_scene(prob, "hybrid", SceneSolverOptions(max_hybrid_modes=1000))
 
 
 def test_bad_method_options_and_references_are_rejected():
@@ -252,7 +252,7 @@ def test_bad_method_options_and_references_are_rejected():
     with pytest.raises(InputError, match="method: unknown method 'sum'"):
         solve_scene(prob, "sum")
     with pytest.raises(InputError, match="backend"):
-        SolverOptions(backend="cuda")
+        SceneSolverOptions(backend="cuda")
     with pytest.raises(InputError, match=r"T_world_cam_init: view 2 has neither"):
         solve_scene(dataclasses.replace(prob, T_world_cam_init={0: np.eye(4), 1: np.eye(4)}))
     objs = (dataclasses.replace(prob.objects[0], detections=(0, 99)),) + prob.objects[1:]
@@ -281,7 +281,7 @@ def test_problem_without_objects_returns_an_empty_scene():
 
 @pytest.mark.parametrize("n_cams,n_objs", [(5, 2), (2, 5)])
 def test_schur_marginals_equal_the_dense_inverse(n_cams, n_objs):
-    from sceneopt.levenberg_marquardt import SchurMarginals, bipartite_system
+    from sceneopt.graph.levenberg_marquardt import SchurMarginals, bipartite_system
 
     rng = np.random.default_rng(n_cams)
     cam = np.repeat(np.arange(n_cams), n_objs)

@@ -12,7 +12,10 @@ from eprogdr.bop.records import Scene
 from eprogdr.distribution import DetectionDistribution
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose, make_pose, se3_log, so3_exp
-from sceneopt.components import make_detection
+from eprogdr.simulate import SimulatorConfig, simulate_distributions
+from sceneopt.frontend.components import make_detection
+from sceneopt.frontend.ransac import RansacOptions, ransac_pair
+from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.pipeline import (
     CameraPrior,
     PipelineOptions,
@@ -20,9 +23,6 @@ from sceneopt.pipeline import (
     object_geometry,
     optimize_scenes,
 )
-from sceneopt.ransac import RansacOptions, ransac_pair
-from sceneopt.simulate import SimulatorConfig, simulate_distributions
-from sceneopt.symmetric_distance import symmetric_distance
 from tests.test_sceneopt_frontend_data import FakeDataset, make_dataset, make_scene, models, table_objects
 
 

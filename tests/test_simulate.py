@@ -9,14 +9,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, make_pose, se3_log, so3_log
-from sceneopt.simulate import (
+from eprogdr.geometry import bbox_corners, invert_pose, make_pose, se3_log, so3_log
+from eprogdr.simulate import (
     SimulatorConfig,
     confusable_transform,
     mixture_log_density,
     simulate_distributions,
 )
-from sceneopt.symmetric_distance import bbox_corners, symmetric_distance
+from sceneopt.frontend.symmetric_distance import symmetric_distance
 from tests.test_sceneopt_frontend_data import make_dataset, models
 
 

@@ -11,9 +11,9 @@ from rerun.chunk import RrdReader
 from eprogdr.bop.records import ObjectModel
 from eprogdr.distribution import PoseDistribution
 from eprogdr.geometry import invert_pose, make_pose, se3_exp
+from sceneopt.outputs.viz import TIMELINE, VizOptions, save_scenes_rrd, scene_root
 from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
-from sceneopt.viz import TIMELINE, VizOptions, save_scenes_rrd, scene_root
 
 
 @pytest.fixture(autouse=True)
@@ -179,7 +179,7 @@ def test_view_command_checks_the_recording(tmp_path):
 def test_rerun_viewer_ships_with_the_sdk():
     import subprocess
 
-    from sceneopt.viz import rerun_command
+    from sceneopt.outputs.viz import rerun_command
 
     out = subprocess.run([*rerun_command(), "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and rr.__version__ in out.stdout

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,13 +32,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.special import logsumexp
 
+from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ImageRecord, ObjectModel
 from eprogdr.bop.symmetry import symmetry_transforms
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
-from eprogdr.geometry import adjoint, invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from eprogdr.geometry import adjoint, bbox_corners, invert_pose, make_pose, se3_exp, se3_log, so3_exp
 from eprogdr.text_files import load_mapping
-from sceneopt.symmetric_distance import bbox_corners
 
 _LOG_2 = math.log(2.0)
 
@@ -460,28 +460,112 @@ def simulate_image(
     return out
 
 
+class Simulator:
+    """The simulator as a :class:`~eprogdr.sources.DistributionSource`.
+
+    models: obj_id -> model (the dataset's). image_size: (width, height) of a record (default: from
+    the image file's header). Each image draws from its own generator seeded by (seed, scene_id,
+    im_id), so an image's distributions do not depend on which other images are simulated.
+
+    With ``detections=None`` it detects the visible ground-truth instances itself (with the
+    configured misses and outliers). With detections given, each one gets a distribution: about
+    the ground-truth instance of its label whose box overlaps its box best (IoU >= ``min_iou``),
+    otherwise (a false positive) about a random pose back-projected from its box centre.
+    """
+
+    def __init__(
+        self,
+        models: Mapping[int, ObjectModel],
+        config: SimulatorConfig,
+        seed: int = 0,
+        image_size: Callable[[ImageRecord], tuple[int, int]] | None = None,
+        min_iou: float = 0.3,
+    ) -> None:
+        from eprogdr.bop.dataset import image_size as image_size_from_file
+
+        self.config = config
+        self.seed = int(seed)
+        self.min_iou = float(min_iou)
+        self._infos = {obj_id: _model_info(m, config) for obj_id, m in sorted(models.items())}
+        self._image_size = image_size or image_size_from_file
+
+    def distributions_for_image(
+        self, record: ImageRecord, detections: Sequence[Detection] | None
+    ) -> list[DetectionDistribution]:
+        rng = np.random.default_rng([self.seed, int(record.scene_id), int(record.im_id)])
+        size = self._image_size(record)
+        if detections is None:
+            return simulate_image(rng, record, size, self._infos, self.config)
+        return [self._explain(rng, record, size, d) for d in detections]
+
+    def _explain(
+        self, rng: np.random.Generator, record: ImageRecord, size: tuple[int, int], det: Detection
+    ) -> DetectionDistribution:
+        if (det.scene_id, det.im_id) != (record.scene_id, record.im_id):
+            raise InputError(
+                f"detection of scene {det.scene_id} im_id {det.im_id} passed for image scene "
+                f"{record.scene_id} im_id {record.im_id}",
+                field="detections",
+            )
+        if det.obj_id not in self._infos:
+            raise InputError(f"detection names obj_id {det.obj_id}, which has no model", field="obj_id")
+        info, K = self._infos[det.obj_id], record.camera.K
+        best, best_iou = None, self.min_iou
+        for g in record.gt:
+            if g.obj_id == det.obj_id:
+                iou = _iou(_bbox(g.T_cam_obj, K, info.corners, size), np.asarray(det.bbox, dtype=np.float64))
+                if iou >= best_iou:
+                    best, best_iou = g, iou
+        if best is not None:
+            u = rng.random()
+            second = (
+                "major"
+                if u < self.config.wrong_mode_highest_prob
+                else "minor" if u < self.config.wrong_mode_prob else "none"
+            )
+            dist = _distribution(
+                rng, info, best.T_cam_obj, K, size, self.config, det.score, second, self.config.perturb_mode
+            )
+        else:
+            # A false positive: the box centre back-projected at a depth of the image's objects.
+            depths = [float(g.T_cam_obj[2, 3]) for g in record.gt if g.T_cam_obj[2, 3] > 0] or [0.5]
+            x, y, w, h = det.bbox
+            z = rng.uniform(min(depths), max(depths))
+            centre = np.array([x + w / 2, y + h / 2, 1.0])
+            T = make_pose(_random_rotation(rng), z * np.linalg.solve(K, centre))
+            cfg = dataclasses.replace(self.config, spread_continuous=False, spread_discrete=False)
+            one = _ModelInfo(info.model, info.corners, np.eye(4)[None], info.confusable)
+            dist = _distribution(rng, one, T, K, size, cfg, det.score, "none", False)
+        return DetectionDistribution(record.scene_id, record.im_id, dist)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (x, y, w, h) boxes."""
+    w = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    h = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    inter = w * h
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
 def simulate_distributions(
     dataset, split: str, config: SimulatorConfig, seed: int = 0, scene_ids: Sequence[int] | None = None
 ) -> list[DetectionDistribution]:
     """Simulated distributions for every image of ``split`` (or of ``scene_ids``).
 
-    dataset: a ``BopDataset`` (``scene_ids``, ``scene``, ``models``, ``image_size``). Each image
-    draws from its own generator seeded by (seed, scene_id, im_id), so results do not depend on
-    which scenes are simulated together.
+    dataset: a ``BopDataset`` (``scene_ids``, ``scene``, ``models``, ``image_size``). The images go
+    through a :class:`Simulator`, so the result is the source's, image by image.
     """
-    models = dataset.models()
-    infos = {obj_id: _model_info(m, config) for obj_id, m in sorted(models.items())}
     available = list(dataset.scene_ids(split))
     if scene_ids is None:
         scene_ids = available
     missing = sorted(set(scene_ids) - set(available))
     if missing:
         raise InputError(f"scenes {missing} are not in split {split!r} (has {available})", field="scene_ids")
+    source = Simulator(dataset.models(), config, seed=seed, image_size=dataset.image_size)
     out: list[DetectionDistribution] = []
     for sid in scene_ids:
         scene = dataset.scene(split, sid)
         for im_id in sorted(scene.images):
-            record = scene.images[im_id]
-            rng = np.random.default_rng([int(seed), int(sid), int(im_id)])
-            out.extend(simulate_image(rng, record, dataset.image_size(record), infos, config))
+            out.extend(source.distributions_for_image(scene.images[im_id], None))
     return out

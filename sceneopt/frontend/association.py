@@ -11,8 +11,8 @@ highest does not set the initial pose), refined by the information-weighted mean
 components: a single detection's error can put the start outside the narrow basin that tight
 mixture components have, and the mixture solve does not recover from there.
 
-The same grouping and consensus are reused after RANSAC (``sceneopt.ransac``) with the edges it
-found and the cameras that ``sceneopt.initialization`` chained.
+The same grouping and consensus are reused after RANSAC (``sceneopt.frontend.ransac``) with the edges it
+found and the cameras that ``sceneopt.frontend.initialization`` chained.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from eprogdr.geometry import adjoint, invert_pose, se3_exp, se3_log
-from sceneopt.components import corner_sigma
+from sceneopt.frontend.components import corner_sigma
+from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.problem import Detection, ObjectHypothesis
-from sceneopt.symmetric_distance import symmetric_distance
 
 _CHUNK_ELEMENTS = 4_000_000
 #: Likelihood floor of a detection with no component at a candidate (about its outlier weight x the

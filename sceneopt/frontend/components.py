@@ -19,9 +19,9 @@ import numpy as np
 from eprogdr.distribution import PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.geometry import hat, invert_pose, is_rotation, se3_exp
-from sceneopt.factors.se3_jacobians import pose_log
+from sceneopt.frontend.symmetric_distance import symmetric_distance
+from sceneopt.graph.factors.se3_jacobians import pose_log
 from sceneopt.problem import Detection, MixtureComponent
-from sceneopt.symmetric_distance import symmetric_distance
 
 
 @dataclass(frozen=True)

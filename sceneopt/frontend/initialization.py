@@ -19,15 +19,15 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
 from eprogdr.geometry import invert_pose, make_pose
-from sceneopt.association import (
+from sceneopt.frontend.association import (
     AssociationOptions,
     component_poses,
     group_with_view_exclusivity,
     hypotheses_from_groups,
     pairwise_component_distances,
 )
+from sceneopt.frontend.ransac import PairLink
 from sceneopt.problem import Detection, ObjectHypothesis
-from sceneopt.ransac import PairLink
 
 
 @dataclass(frozen=True, eq=False)

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from eprogdr.geometry import invert_pose
-from sceneopt.association import component_poses, component_sigmas
+from sceneopt.frontend.association import component_poses, component_sigmas
+from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.problem import Detection
-from sceneopt.symmetric_distance import symmetric_distance
 
 _HYP_CHUNK = 4096
 

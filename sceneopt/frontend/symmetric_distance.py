@@ -16,13 +16,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def bbox_corners(bbox_min: np.ndarray, bbox_size: np.ndarray) -> np.ndarray:
-    """(8, 3) corners of an axis-aligned box given its min corner and size."""
-    lo = np.asarray(bbox_min, dtype=np.float64)
-    hi = lo + np.asarray(bbox_size, dtype=np.float64)
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-
-
 def _nearest_copy(
     T1: np.ndarray, T2: np.ndarray, corners: np.ndarray, symmetries: np.ndarray
 ) -> np.ndarray:

@@ -9,7 +9,7 @@ from collections.abc import Callable, Mapping, Sequence
 import gtsam
 import numpy as np
 
-from sceneopt.factors.mixture_math import MixtureResidual
+from sceneopt.graph.factors.mixture_math import MixtureResidual
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
 

@@ -20,14 +20,19 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
-from sceneopt.estimate_report import build_estimate, marginal_covariances, snapshot
-from sceneopt.factors.custom_mixture import mixture_custom_factor
-from sceneopt.factors.mixture_model import DetectionMixture, check_pose, detection_mixtures, sqrt_information
-from sceneopt.factors.robust_gaussian import robust_gaussian_factor, top_component
-from sceneopt.mixture_terms import build_terms, evaluate_terms
+from sceneopt.graph.estimate_report import build_estimate, marginal_covariances, snapshot
+from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
+from sceneopt.graph.factors.mixture_model import (
+    DetectionMixture,
+    check_pose,
+    detection_mixtures,
+    sqrt_information,
+)
+from sceneopt.graph.factors.robust_gaussian import robust_gaussian_factor, top_component
+from sceneopt.graph.layout import aligned_mixture, camera_key, object_key
+from sceneopt.graph.mixture_terms import build_terms, evaluate_terms
 from sceneopt.problem import Detection, ObjectHypothesis, SceneProblem, View
 from sceneopt.scene import SceneEstimate, SolverStep
-from sceneopt.scene_layout import aligned_mixture, camera_key, object_key
 
 INCREMENTAL_METHODS = ("max-sum", "max", "robust-gaussian")
 

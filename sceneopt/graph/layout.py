@@ -14,8 +14,13 @@ import gtsam
 import numpy as np
 
 from eprogdr.errors import InputError
-from sceneopt.factors.mixture_model import DetectionMixture, check_pose, detection_mixtures, sqrt_information
-from sceneopt.factors.symmetry_alignment import align_to_symmetry
+from sceneopt.graph.factors.mixture_model import (
+    DetectionMixture,
+    check_pose,
+    detection_mixtures,
+    sqrt_information,
+)
+from sceneopt.graph.factors.symmetry_alignment import align_to_symmetry
 from sceneopt.problem import Detection, SceneProblem, View
 
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sceneopt.factors.mixture_math import MixtureResidual, between_errors, mixture_residual, whiten
-from sceneopt.factors.mixture_model import DetectionMixture, MixtureBatch, stack_mixtures
-from sceneopt.factors.symmetry_alignment import align_to_symmetry
+from sceneopt.graph.factors.mixture_math import MixtureResidual, between_errors, mixture_residual, whiten
+from sceneopt.graph.factors.mixture_model import DetectionMixture, MixtureBatch, stack_mixtures
+from sceneopt.graph.factors.symmetry_alignment import align_to_symmetry
 
 
 @dataclass(frozen=True, eq=False)

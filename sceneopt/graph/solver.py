@@ -18,23 +18,28 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose, se3_log
-from sceneopt.estimate_report import build_estimate, marginal_covariances, snapshot
-from sceneopt.factors.custom_mixture import mixture_custom_factor
-from sceneopt.factors.hybrid import hybrid_object_modes
-from sceneopt.factors.robust_gaussian import component_factor, robust_gaussian_factor, top_component
-from sceneopt.factors.se3_jacobians import se3_right_jacobian_inverse
-from sceneopt.levenberg_marquardt import LMSettings, SchurMarginals, bipartite_system, levenberg_marquardt
-from sceneopt.mixture_terms import MixtureTerms, build_terms, evaluate_terms
+from sceneopt.graph.estimate_report import build_estimate, marginal_covariances, snapshot
+from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
+from sceneopt.graph.factors.hybrid import hybrid_object_modes
+from sceneopt.graph.factors.robust_gaussian import component_factor, robust_gaussian_factor, top_component
+from sceneopt.graph.factors.se3_jacobians import se3_right_jacobian_inverse
+from sceneopt.graph.layout import SceneLayout, aligned_mixture, build_layout, camera_key, object_key
+from sceneopt.graph.levenberg_marquardt import (
+    LMSettings,
+    SchurMarginals,
+    bipartite_system,
+    levenberg_marquardt,
+)
+from sceneopt.graph.mixture_terms import MixtureTerms, build_terms, evaluate_terms
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate, SolverStep
-from sceneopt.scene_layout import SceneLayout, aligned_mixture, build_layout, camera_key, object_key
 
 METHODS = ("max-sum", "max", "hybrid", "robust-gaussian")
 BACKENDS = ("vectorized", "gtsam")
 
 
 @dataclass(frozen=True)
-class SolverOptions:
+class SceneSolverOptions:
     """backend: "vectorized" or "gtsam" (max-sum/max; robust-gaussian and the hybrid refinement
     always use gtsam's native factors). LM: gtsam's defaults with tight tolerances so noise-free
     problems converge to 1e-9; lambda_initial/lambda_factor are gtsam's absolute λ·I damping
@@ -161,7 +166,7 @@ def _solve_vectorized(
     layout: SceneLayout,
     state: _State,
     kind: str,
-    options: SolverOptions,
+    options: SceneSolverOptions,
     history: list[SolverStep],
     terms: MixtureTerms,
 ):
@@ -226,7 +231,7 @@ def _solve_vectorized(
 
 
 def _nonlinear_graph(
-    layout: SceneLayout, state: _State, method: str, options: SolverOptions, modes: dict[int, int] | None
+    layout: SceneLayout, state: _State, method: str, options: SceneSolverOptions, modes: dict[int, int] | None
 ) -> gtsam.NonlinearFactorGraph:
     p = layout.problem
     graph = gtsam.NonlinearFactorGraph()
@@ -262,7 +267,7 @@ def _solve_gtsam(
     layout: SceneLayout,
     state: _State,
     method: str,
-    options: SolverOptions,
+    options: SceneSolverOptions,
     history: list[SolverStep],
     modes: dict[int, int] | None = None,
 ):
@@ -290,7 +295,7 @@ def _solve_gtsam(
     return float(graph.error(result)), it, lambda: gtsam.Marginals(graph, result)
 
 
-def _hybrid_modes(layout: SceneLayout, state: _State, options: SolverOptions) -> dict[int, int]:
+def _hybrid_modes(layout: SceneLayout, state: _State, options: SceneSolverOptions) -> dict[int, int]:
     p = layout.problem
     by_object: dict[int, list[int]] = {}
     for n, row in enumerate(layout.rows):
@@ -318,10 +323,10 @@ def _hybrid_modes(layout: SceneLayout, state: _State, options: SolverOptions) ->
 
 
 def solve_scene(
-    problem: SceneProblem, method: str = "max-sum", options: SolverOptions | None = None
+    problem: SceneProblem, method: str = "max-sum", options: SceneSolverOptions | None = None
 ) -> SceneEstimate:
     """Optimize every camera and object of ``problem`` jointly; see the module docstring."""
-    opt = options or SolverOptions()
+    opt = options or SceneSolverOptions()
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; expected one of {METHODS}", field="method")
     layout = build_layout(problem)

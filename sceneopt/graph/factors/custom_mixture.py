@@ -10,9 +10,9 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from sceneopt.factors.mixture_math import between_errors, mixture_residual, whiten
-from sceneopt.factors.mixture_model import DetectionMixture
-from sceneopt.factors.symmetry_alignment import align_to_symmetry
+from sceneopt.graph.factors.mixture_math import between_errors, mixture_residual, whiten
+from sceneopt.graph.factors.mixture_model import DetectionMixture
+from sceneopt.graph.factors.symmetry_alignment import align_to_symmetry
 
 
 def mixture_custom_factor(

@@ -17,8 +17,8 @@ import gtsam
 import numpy as np
 
 from eprogdr.errors import InputError
-from sceneopt.factors.mixture_model import DetectionMixture
-from sceneopt.factors.robust_gaussian import component_factor
+from sceneopt.graph.factors.mixture_model import DetectionMixture
+from sceneopt.graph.factors.robust_gaussian import component_factor
 
 
 def joint_mode_count(mixtures: Sequence[DetectionMixture]) -> int:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from sceneopt.factors.custom_mixture import mixture_custom_factor
-from sceneopt.factors.mixture_model import DetectionMixture
+from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
+from sceneopt.graph.factors.mixture_model import DetectionMixture
 
 
 def max_mixture_factor(

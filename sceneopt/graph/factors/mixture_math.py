@@ -22,7 +22,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from eprogdr.geometry import adjoint, invert_pose
-from sceneopt.factors.se3_jacobians import pose_log, se3_right_jacobian_inverse
+from sceneopt.graph.factors.se3_jacobians import pose_log, se3_right_jacobian_inverse
 
 DAMPING_D = 10.0
 KINDS = ("max-sum", "max")

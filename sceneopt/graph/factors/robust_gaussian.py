@@ -10,7 +10,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from sceneopt.factors.mixture_model import DetectionMixture
+from sceneopt.graph.factors.mixture_model import DetectionMixture
 
 
 def top_component(mixture: DetectionMixture) -> int:

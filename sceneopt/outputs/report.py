@@ -1,0 +1,44 @@
+"""The summary that ``sceneopt optimize`` prints: one row per scene, the notes, the files written."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from rich.console import Console
+from rich.table import Table
+
+if TYPE_CHECKING:
+    from sceneopt.pipeline import SolvedScene
+
+
+def print_summary(console: Console, solved: Sequence[SolvedScene], out: Path, rrd: bool) -> None:
+    """The summary table of ``sceneopt optimize``, its notes and the files written."""
+    table = Table(title="sceneopt: scenes")
+    # Short headers: the table must fit an 80-column terminal; the caption spells them out.
+    table.caption = (
+        "dets: detections; groups: view groups; skipped: views without detections; "
+        "-/+: detections detached/attached by re-association; s: seconds"
+    )
+    for col in ("scene", "views", "dets", "objects", "groups", "skipped", "-/+", "error", "s"):
+        table.add_column(col, justify="right", no_wrap=True)
+    for s in solved:
+        r, e = s.report, s.estimate
+        table.add_row(
+            str(r.scene_id),
+            str(r.n_views),
+            str(r.n_detections),
+            str(len(e.objects)),
+            str(len(e.view_groups)),
+            ",".join(map(str, r.skipped_views)) or "-",
+            f"-{r.detached}/+{r.attached}",
+            f"{e.final_error:.4g}",
+            f"{s.seconds:.2f}",
+        )
+    console.print(table)
+    for s in solved:
+        for msg in s.report.messages:
+            console.print(f"[yellow]note:[/] {msg}", highlight=False)
+    files = ["scene.json", "results.csv"] + (["scene.rrd"] if rrd else [])
+    console.print(f"wrote {', '.join(str(out / f) for f in files)}", highlight=False)
