@@ -11,14 +11,14 @@ BIN=${BIN:-.venv/bin}
 DATA="$OUT/dataset"
 
 "$BIN/eprogdr" synth "$DATA" --split test --scenes 2 --views 5 --seed 0 --width 320 --height 240
-"$BIN/eprogdr" gt-results --dataset "$DATA" --split test --out "$OUT/gt_results.csv"
+"$BIN/eprogdr" gt-results --dataset "$DATA" --split test --out "$OUT/gt_results.csv" --overwrite
 echo "== ground truth as results =="
-"$BIN/eprogdr" eval --dataset "$DATA" --split test --results "$OUT/gt_results.csv" --out "$OUT/gt_scores.json"
+"$BIN/eprogdr" eval --dataset "$DATA" --split test --results "$OUT/gt_results.csv" --out "$OUT/gt_scores.json" --overwrite
 
 "$BIN/sceneopt" simulate --dataset "$DATA" --split test --preset ambiguous --seed 0 --out "$OUT/distributions.npz"
 "$BIN/sceneopt" optimize --dataset "$DATA" --split test --distributions "$OUT/distributions.npz" \
     --cameras known --method max-sum --out "$OUT/sceneopt"
 echo "== multi-view fusion (sceneopt max-sum) =="
 "$BIN/eprogdr" eval --dataset "$DATA" --split test --results "$OUT/sceneopt/results.csv" \
-    --out "$OUT/sceneopt_scores.json"
+    --out "$OUT/sceneopt_scores.json" --overwrite
 echo "Open the fused scene with: $BIN/sceneopt view $OUT/sceneopt/scene.rrd"

@@ -166,3 +166,113 @@ def test_synth_size_bounds_refused_fast_with_the_estimate(tmp_path, scenes, expe
     out = _flat(res.output)
     assert "--scenes" in out and expected in out
     assert not (tmp_path / "big").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# --out checked against the inputs and the ground truth; existing outputs need --overwrite
+
+
+def _gt_csv(ds: Path, tmp_path: Path) -> Path:
+    csv = tmp_path / "gt.csv"
+    res = runner.invoke(eprogdr_app, ["gt-results", "--dataset", str(ds), "--out", str(csv)])
+    assert res.exit_code == 0, res.output
+    return csv
+
+
+def test_eval_out_equal_to_results_is_refused_and_the_csv_kept(synth_test_split, tmp_path):
+    csv = _gt_csv(synth_test_split, tmp_path)
+    before = csv.read_bytes()
+    args = ["eval", "--dataset", str(synth_test_split), "--results", str(csv), "--out", str(csv)]
+    res = runner.invoke(eprogdr_app, [*args, "--overwrite"])
+    assert res.exit_code == 2 and "is also the input --results" in _flat(res.output)
+    assert csv.read_bytes() == before
+
+
+def test_eval_out_through_a_link_to_the_results_is_refused(synth_test_split, tmp_path):
+    csv = _gt_csv(synth_test_split, tmp_path)
+    link = tmp_path / "link.json"
+    link.symlink_to(csv)
+    args = [
+        "eval",
+        "--dataset",
+        str(synth_test_split),
+        "--results",
+        str(csv),
+        "--out",
+        str(link),
+        "--overwrite",
+    ]
+    res = runner.invoke(eprogdr_app, args)
+    assert res.exit_code == 2 and "is also the input --results" in _flat(res.output)
+
+
+@pytest.mark.parametrize(
+    "target",
+    ["test/000000/scene_gt.json", "models/models_info.json", "camera.json", "test_targets_bop19.json"],
+)
+def test_gt_results_out_in_the_ground_truth_is_refused(synth_test_split, tmp_path, target):
+    ds = _copy(synth_test_split, tmp_path)
+    before = (ds / target).read_bytes()
+    res = runner.invoke(
+        eprogdr_app, ["gt-results", "--dataset", str(ds), "--out", str(ds / target), "--overwrite"]
+    )
+    assert res.exit_code == 2 and "lies inside the dataset's ground truth" in _flat(res.output)
+    assert (ds / target).read_bytes() == before
+
+
+def test_eval_out_in_the_ground_truth_is_refused(synth_test_split, tmp_path):
+    ds = _copy(synth_test_split, tmp_path)
+    csv = _gt_csv(ds, tmp_path)
+    out = ds / "test" / "000000" / "scene_gt_info.json"
+    res = runner.invoke(eprogdr_app, ["eval", "--dataset", str(ds), "--results", str(csv), "--out", str(out)])
+    assert res.exit_code == 2 and "lies inside the dataset's ground truth" in _flat(res.output)
+
+
+def test_existing_outputs_need_overwrite(synth_test_split, tmp_path):
+    csv = _gt_csv(synth_test_split, tmp_path)
+    res = runner.invoke(eprogdr_app, ["gt-results", "--dataset", str(synth_test_split), "--out", str(csv)])
+    assert res.exit_code == 2 and "exists; pass --overwrite" in _flat(res.output)
+    res = runner.invoke(
+        eprogdr_app, ["gt-results", "--dataset", str(synth_test_split), "--out", str(csv), "--overwrite"]
+    )
+    assert res.exit_code == 0, res.output
+    scores = tmp_path / "s.json"
+    scores.write_text("mine\n")
+    args = ["eval", "--dataset", str(synth_test_split), "--results", str(csv), "--out", str(scores)]
+    res = runner.invoke(eprogdr_app, args)
+    assert res.exit_code == 2 and "exists; pass --overwrite" in _flat(res.output)
+    assert scores.read_text() == "mine\n"
+    res = runner.invoke(eprogdr_app, [*args, "--overwrite"])
+    assert res.exit_code == 0 and json.loads(scores.read_text())["bop19_average_recall"] == 1.0
+    res = runner.invoke(eprogdr_app, [*args[:-1], str(tmp_path), "--overwrite"])
+    assert res.exit_code == 2 and "is a folder" in _flat(res.output)
+
+
+# ---------------------------------------------------------------------------------------------
+# eprogdr eval: depth of the wrong size, valid JSON
+
+
+def test_eval_depth_of_the_wrong_size_is_refused(synth_test_split, tmp_path):
+    from PIL import Image
+
+    ds = _copy(synth_test_split, tmp_path)
+    csv = _gt_csv(ds, tmp_path)
+    depth = ds / "test" / "000000" / "depth" / "000000.png"
+    Image.fromarray(np.asarray(Image.open(depth))[::2, ::2].copy()).save(depth)
+    res = runner.invoke(eprogdr_app, ["eval", "--dataset", str(ds), "--results", str(csv)])
+    out = _flat(res.output)
+    assert res.exit_code == 2, res.output
+    assert str(depth) in out and "the depth image is 24x18 px, the image 48x36 px" in out
+
+
+def test_eval_huge_time_writes_valid_json(synth_test_split, tmp_path):
+    csv = _gt_csv(synth_test_split, tmp_path)
+    lines = csv.read_text().splitlines()
+    csv.write_text("\n".join([lines[0], *(line.rsplit(",", 1)[0] + ",1e308" for line in lines[1:])]) + "\n")
+    out = tmp_path / "s.json"
+    args = ["eval", "--dataset", str(synth_test_split), "--results", str(csv), "--out", str(out)]
+    res = runner.invoke(eprogdr_app, args)
+    assert res.exit_code == 0, res.output
+    text = out.read_text()
+    assert "Infinity" not in text and "NaN" not in text
+    assert json.loads(text)["bop19_average_time_per_image"] == pytest.approx(1e308)

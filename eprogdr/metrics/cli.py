@@ -15,6 +15,7 @@ from eprogdr.bop.dataset import BopDataset
 from eprogdr.bop.results import read_results_csv, write_results_csv
 from eprogdr.errors import InputError
 from eprogdr.metrics.evaluate import evaluate, ground_truth_estimates, scores_table, write_scores_json
+from eprogdr.output_paths import check_output
 
 _EXIT_INPUT_ERROR = 2
 
@@ -37,10 +38,13 @@ def eval_command(
     split: str = typer.Option("test", "--split", help="Split folder to evaluate on."),
     results: Path = typer.Option(..., "--results", help="BOP19 results CSV."),
     out: Path | None = typer.Option(None, "--out", help="Write the scores as JSON here."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
 ) -> None:
     """Score a BOP19 results CSV: AR (VSD, MSSD, MSPD) and ADD(-S) 0.1d, per object and overall."""
     console = Console()
     try:
+        if out is not None:
+            check_output(out, inputs={"--results": results}, dataset=dataset, overwrite=overwrite)
         ds = BopDataset(dataset)
         estimates = read_results_csv(results)
         scores = evaluate(ds, split, estimates, progress=console.is_terminal, results_path=results)
@@ -59,9 +63,11 @@ def gt_results_command(
     dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder."),
     split: str = typer.Option("test", "--split", help="Split folder whose ground truth to write."),
     out: Path = typer.Option(..., "--out", help="Results CSV to write."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
 ) -> None:
     """Write the ground truth of a split's targets as a BOP19 results CSV (score 1, time -1)."""
     try:
+        check_output(out, dataset=dataset, overwrite=overwrite)
         estimates = ground_truth_estimates(BopDataset(dataset), split)
         try:
             write_results_csv(out, estimates)

@@ -127,7 +127,8 @@ def _check_estimates(
         times.setdefault(key, est.time)
     if not times_available or not times:
         return -1.0
-    return float(np.mean(list(times.values())))
+    # sum of t/n, not sum/n: finite times (up to 1.8e308 s) give a finite mean, so valid JSON
+    return float(sum(t / len(times) for t in times.values()))
 
 
 # ------------------------------------------------------------------------------------ errors
@@ -139,13 +140,24 @@ class _ImageContext:
 
     record: ImageRecord
     width: int
+    height: int | None = None
     dist_test: np.ndarray | None = None
     gt_dist: dict[int, np.ndarray] = field(default_factory=dict)
 
     def test_distance(self) -> np.ndarray:
-        """Distance image (H, W) of the measured depth, read on first use."""
+        """Distance image (H, W) of the measured depth, read on first use; InputError when its size
+        is not the image's (VSD would compare renders of one size with depth of another)."""
         if self.dist_test is None:
-            self.dist_test = depth_to_distance(load_depth(self.record), self.record.camera.K)
+            depth = load_depth(self.record)
+            if self.height is not None and depth.shape != (self.height, self.width):
+                rec = self.record
+                raise InputError(
+                    f"scene {rec.scene_id} im_id {rec.im_id}: the depth image is {depth.shape[1]}x"
+                    f"{depth.shape[0]} px, the image {self.width}x{self.height} px; expected the same size",
+                    path=rec.depth_path,
+                    field="depth",
+                )
+            self.dist_test = depth_to_distance(depth, self.record.camera.K)
         return self.dist_test
 
 
@@ -282,7 +294,8 @@ def evaluate(
                     )
                 inst_counts[t.obj_id] = t.inst_count
             gt_valid = image_gt_valid(rec, inst_counts)
-            ctx = _ImageContext(record=rec, width=dataset.image_size(rec)[0])
+            width, height = dataset.image_size(rec)
+            ctx = _ImageContext(record=rec, width=width, height=height)
             for t in im_targets:
                 model = models[t.obj_id]
                 if t.obj_id not in syms_cache:
@@ -372,7 +385,11 @@ def scores_to_json(scores: EvaluationScores) -> dict[str, Any]:
 
 def write_scores_json(path: str | Path, scores: EvaluationScores) -> None:
     """Write :func:`scores_to_json` to ``path`` atomically."""
-    atomic_write_text(path, json.dumps(scores_to_json(scores), indent=2) + "\n")
+    try:
+        text = json.dumps(scores_to_json(scores), indent=2, allow_nan=False)
+    except ValueError as e:  # a NaN/Infinity would make the file invalid JSON
+        raise InputError(f"the scores hold a non-finite number ({e})", path=path) from None
+    atomic_write_text(path, text + "\n")
 
 
 def scores_table(scores: EvaluationScores) -> Table:
