@@ -39,7 +39,8 @@ def _scene_ids(text: str | None) -> list[int] | None:
 
 
 def _fail(exc: InputError) -> None:
-    _err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    # markup=False: a path like "runs/[2024]" must print as it is, not as rich markup.
+    _err.print(f"error: {exc}", style="bold red", markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(code=2)
 
 
@@ -208,22 +209,32 @@ def simulate(
 def view(
     recording: Path = typer.Argument(..., help="A .rrd file written by `sceneopt optimize`."),
     web: bool = typer.Option(False, "--web", help="Serve the web viewer on 127.0.0.1 instead of a window."),
-    web_port: int = typer.Option(9090, "--web-port", help="HTTP port of the web viewer (with --web)."),
+    port: int = typer.Option(9090, "--port", "--web-port", help="HTTP port of the web viewer (with --web)."),
+    grpc_port: int = typer.Option(9876, "--grpc-port", help="Port the web viewer streams from (with --web)."),
 ) -> None:
-    """Open a scene recording in the rerun viewer (native window, or the web viewer on 127.0.0.1)."""
-    from sceneopt.outputs.viz import open_viewer, serve_web_viewer
+    """Open a scene recording in the rerun viewer (native window, or the web viewer on 127.0.0.1).
+
+    Exits 1 with a one-line reason when the viewer cannot start (no display, a port in use).
+    """
+    from sceneopt.outputs.viz import ViewerError, open_viewer, serve_web_viewer
 
     if not recording.is_file():
         _fail(InputError("recording not found", path=recording))
-    if web:
-        _out.print(f"serving the web viewer on http://127.0.0.1:{web_port} (Ctrl-C to stop)", highlight=False)
-        proc = serve_web_viewer(recording, web_port=web_port)
-    else:
-        proc = open_viewer(recording)
     try:
-        raise typer.Exit(code=proc.wait())
-    except KeyboardInterrupt:
-        proc.terminate()
+        if web:
+            serve_web_viewer(
+                recording,
+                web_port=port,
+                grpc_port=grpc_port,
+                on_ready=lambda: _out.print(
+                    f"serving the web viewer on http://127.0.0.1:{port} (Ctrl-C to stop)", highlight=False
+                ),
+            )
+        else:
+            open_viewer(recording)
+    except ViewerError as exc:
+        _err.print(f"error: {exc}", style="bold red", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(code=1) from None
 
 
 if __name__ == "__main__":

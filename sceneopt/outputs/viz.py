@@ -18,9 +18,13 @@ temporary path and renamed when complete.
 
 from __future__ import annotations
 
+import os
+import socket
 import subprocess
 import sys
-from collections.abc import Mapping, Sequence
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -271,25 +275,110 @@ def rerun_command() -> list[str]:
     return [sys.executable, "-m", "rerun_cli"]
 
 
-def open_viewer(rrd_path: str | Path) -> subprocess.Popen:
-    """Open the native rerun viewer on a saved recording (needs a display)."""
-    return subprocess.Popen([*rerun_command(), str(rrd_path)])
+class ViewerError(RuntimeError):
+    """The viewer could not start or stopped with an error; the message says what to do."""
+
+
+def has_display() -> bool:
+    """Whether a native window can open: always on macOS/Windows, on Linux with X11 or Wayland."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+
+
+def check_port_free(port: int, what: str) -> None:
+    """Raise ViewerError if ``port`` on 127.0.0.1 cannot be bound (in use, or not allowed)."""
+    if not 0 < int(port) < 65536:
+        raise ViewerError(f"{what} port {port} is not in 1..65535")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind(("127.0.0.1", int(port)))
+        except OSError as exc:
+            raise ViewerError(
+                f"{what} port {port} on 127.0.0.1 is not free ({exc.strerror}); pick another"
+            ) from None
+
+
+def _run_viewer(cmd: list[str], ready: Callable[[], bool] | None, on_ready: Callable[[], None] | None) -> int:
+    """Run the viewer, relaying its stderr; an ``Error:`` line or a non-zero status is a failure.
+
+    rerun's viewer prints ``Error: ...`` and exits 0 when it cannot start (no display, port taken),
+    so the status alone does not tell. ``ready`` is polled until true (the web server answering),
+    then ``on_ready`` runs once.
+    """
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, errors="replace")
+    errors: list[str] = []
+
+    def relay() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            sys.stderr.write(line)
+            if "Error:" in line or "error:" in line.split("]", 1)[0]:
+                errors.append(line.strip())
+
+    thread = threading.Thread(target=relay, daemon=True)
+    thread.start()
+    try:
+        if ready is not None:
+            while proc.poll() is None and not ready():
+                time.sleep(0.1)
+            if proc.poll() is None and on_ready is not None:
+                on_ready()
+        code = proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        proc.wait()
+        return 0
+    thread.join(timeout=2)
+    if errors:
+        raise ViewerError(f"the rerun viewer failed: {errors[-1]}")
+    if code != 0:
+        raise ViewerError(f"the rerun viewer exited with status {code}")
+    return 0
+
+
+def open_viewer(rrd_path: str | Path) -> int:
+    """Open the native rerun viewer on a saved recording; blocks until it is closed.
+
+    Raises ViewerError when there is no display (pointing at ``--web``) or the viewer fails.
+    """
+    if not has_display():
+        raise ViewerError(
+            "no display to open a window on (DISPLAY/WAYLAND_DISPLAY unset); "
+            "use `sceneopt view FILE --web` and open the printed address in a browser"
+        )
+    return _run_viewer([*rerun_command(), str(rrd_path)], None, None)
+
+
+def _answers(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.2)
+        return sock.connect_ex(("127.0.0.1", int(port))) == 0
 
 
 def serve_web_viewer(
-    rrd_path: str | Path, *, web_port: int = 9090, grpc_port: int = 9876
-) -> subprocess.Popen:
-    """Serve the web viewer for a saved recording on 127.0.0.1 only (never on all interfaces)."""
-    return subprocess.Popen(
-        [
-            *rerun_command(),
-            str(rrd_path),
-            "--serve-web",
-            "--bind",
-            "127.0.0.1",
-            "--web-viewer-port",
-            str(web_port),
-            "--port",
-            str(grpc_port),
-        ]
-    )
+    rrd_path: str | Path,
+    *,
+    web_port: int = 9090,
+    grpc_port: int = 9876,
+    on_ready: Callable[[], None] | None = None,
+) -> int:
+    """Serve the web viewer for a saved recording on 127.0.0.1 only (never on all interfaces).
+
+    Blocks until interrupted. Both ports are checked first (ViewerError if taken); ``on_ready`` runs
+    once the web server answers, so "serving" is printed only when it is true.
+    """
+    check_port_free(web_port, "web viewer")
+    check_port_free(grpc_port, "gRPC")
+    cmd = [
+        *rerun_command(),
+        str(rrd_path),
+        "--serve-web",
+        "--bind",
+        "127.0.0.1",
+        "--web-viewer-port",
+        str(web_port),
+        "--port",
+        str(grpc_port),
+    ]
+    return _run_viewer(cmd, lambda: _answers(web_port), on_ready)
