@@ -64,7 +64,8 @@ def test_web_viewer_serves_on_the_given_port(rrd):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "sceneopt.cli", "view", str(rrd), "--web", "--port", str(port)]
     proc = subprocess.Popen(
-        [*cmd, "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env
+        [*cmd, "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        env=env,
     )
     try:
         line = proc.stdout.readline()
