@@ -33,6 +33,10 @@ class MixtureComponent:
 class Detection:
     """One detection (an object instance in one view) compressed to mixture components.
 
+    ``index`` is the detection's id, unique within its scene (``SceneProblem`` checks this);
+    ``ObjectHypothesis.detections`` and ``DetectionSupport.detection_index`` refer to it, never to a
+    position in a list (detections may arrive in any order and numbering, e.g. view by view).
+
     ``components`` are sorted by decreasing weight; together with ``outlier_weight`` their
     weights sum to one. The outlier component is a broad Gaussian (``outlier_covariance``)
     centred on the top component, so a wrong detection cannot drag an object.

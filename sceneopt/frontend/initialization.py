@@ -131,11 +131,14 @@ def initialize_unknown_cameras(
         T_world_cam.update(poses)
 
     group_of = {v: gi for gi, g in enumerate(groups) for v in g}
-    edges = [(a, b, d) for l in links for (a, b, d) in l.matches]
+    # RANSAC's matches name detections by Detection.index (an id); the grouping below works on
+    # positions in ``detections``.
+    pos = {d.index: k for k, d in enumerate(detections)}
+    edges = [(pos[a], pos[b], d) for l in links for (a, b, d) in l.matches]
     world = [np.einsum("ij,cjk->cik", T_world_cam[d.view_id], component_poses(d)) for d in detections]
     # World-frame agreement inside each group, for views RANSAC did not pair directly.
     for label in sorted({d.obj_id for d in detections}):
-        idx = [d.index for d in detections if d.obj_id == label]
+        idx = [k for k, d in enumerate(detections) if d.obj_id == label]
         for i_pos, i in enumerate(idx):
             for j in idx[i_pos + 1 :]:
                 di, dj = detections[i], detections[j]

@@ -58,7 +58,7 @@ def reassociate(
     does not use, join it (attached). The returned problem is ``problem`` itself if nothing changed.
     """
     cams = {c.view_id: c.T_world_cam for c in estimate.cameras}
-    dets = problem.detections
+    dets = {d.index: d for d in problem.detections}  # supports name detections by index (an id)
     objects: list[ObjectHypothesis] = []
     detached = 0
     changed = False
