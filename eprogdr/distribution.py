@@ -18,6 +18,9 @@ from eprogdr.errors import InputError
 from eprogdr.geometry import rotation_error
 
 FORMAT_VERSION = 1
+#: Largest translation accepted in a pose (metres): beyond 1000 km it is no object seen by a camera,
+#: and squares of such numbers overflow in the solvers (1e200 m gave tracebacks).
+MAX_TRANSLATION_M = 1.0e6
 _ROT_ATOL = {np.dtype(np.float32): 1e-4, np.dtype(np.float64): 1e-6}
 _LOGW_ATOL = 1e-6
 
@@ -27,6 +30,12 @@ def _check_pose(name: str, T: np.ndarray, atol: float, where: str) -> None:
         raise InputError(f"expected shape (..., 4, 4), got {T.shape}", field=name, path=None) from None
     if not np.all(np.isfinite(T)):
         raise InputError(f"{where}non-finite entries", field=name)
+    t_max = float(np.max(np.abs(T[..., :3, 3]))) if T.size else 0.0
+    if t_max > MAX_TRANSLATION_M:
+        raise InputError(
+            f"{where}translation of {t_max:.3g} m, expected metres within {MAX_TRANSLATION_M:g} m",
+            field=name,
+        )
     err = rotation_error(T[..., :3, :3])
     if np.any(err > atol):
         k = np.unravel_index(int(np.argmax(err)), err.shape) if err.ndim else ()
@@ -202,6 +211,9 @@ _FILE_SHAPES = {
 }
 
 
+_ID_ARRAYS = ("scene_id", "im_id", "obj_id")
+
+
 def load_distributions(path: str | Path) -> list[DetectionDistribution]:
     """Read and validate a distribution file; errors name the file, array and detection index."""
     path = Path(path)
@@ -215,7 +227,14 @@ def load_distributions(path: str | Path) -> list[DetectionDistribution]:
     missing = [name for name in ("format_version", *_FILE_SHAPES) if name not in arrays]
     if missing:
         raise InputError(f"missing arrays {missing}", path=path)
-    version = int(arrays["format_version"])
+    fv = arrays["format_version"]
+    if fv.size != 1 or fv.dtype.kind not in "iu":
+        raise InputError(
+            f"expected one integer ({FORMAT_VERSION}), got dtype {fv.dtype} shape {fv.shape}",
+            path=path,
+            field="format_version",
+        )
+    version = int(fv.reshape(()))
     if version != FORMAT_VERSION:
         raise InputError(
             f"unsupported version {version}, expected {FORMAT_VERSION}", path=path, field="format_version"
@@ -226,6 +245,30 @@ def load_distributions(path: str | Path) -> list[DetectionDistribution]:
         want = tuple(d if s == "D" else k if s == "K" else s for s in shape)
         if arrays[name].shape != want:
             raise InputError(f"expected shape {want}, got {arrays[name].shape}", path=path, field=name)
+    for name in _FILE_SHAPES:
+        kind = arrays[name].dtype.kind
+        if name in _ID_ARRAYS:
+            a = arrays[name]
+            if kind == "f":
+                bad = ~(np.isfinite(a) & (a == np.round(a)))
+                if np.any(bad):
+                    i = int(np.flatnonzero(bad)[0])
+                    raise InputError(
+                        f"detection {i}: expected an integer id, got {float(a[i])!r}", path=path, field=name
+                    )
+            elif kind not in "iu":
+                raise InputError(f"expected integer ids, got dtype {a.dtype}", path=path, field=name)
+        elif kind not in "iuf":
+            raise InputError(f"expected numbers, got dtype {arrays[name].dtype}", path=path, field=name)
+    bad_w = np.isnan(arrays["log_weights"]) | (arrays["log_weights"] == np.inf)
+    if np.any(bad_w):
+        i, j = (int(x) for x in np.argwhere(bad_w)[0])
+        raise InputError(
+            f"detection {i}: sample {j} has log weight {arrays['log_weights'][i, j]}; expected a finite "
+            "number, or -inf for padding",
+            path=path,
+            field="log_weights",
+        )
     out = []
     for i in range(d):
         logw = arrays["log_weights"][i]

@@ -276,3 +276,224 @@ def test_eval_huge_time_writes_valid_json(synth_test_split, tmp_path):
     text = out.read_text()
     assert "Infinity" not in text and "NaN" not in text
     assert json.loads(text)["bop19_average_time_per_image"] == pytest.approx(1e308)
+
+
+# ---------------------------------------------------------------------------------------------
+# pose_distribution(on_invalid="none"): per RoI, whatever the input dtype
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3])
+def test_pose_distribution_float16_inputs_give_every_roi_its_distribution(seed):
+    import torch
+
+    from eprogdr.pnp import pose_distribution
+    from eprogdr.pnp.distribution import DistributionOptions
+    from eprogdr.pnp.synthetic import make_problems
+
+    p = make_problems(4, 64, seed=seed, dtype=torch.float16)
+    out = pose_distribution(
+        p.x3d,
+        p.x2d,
+        p.w2d,
+        p.K,
+        64,
+        options=DistributionOptions(on_invalid="none"),
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert all(d is not None for d in out)
+    assert all(d.covariance.dtype == np.float64 and np.all(np.isfinite(d.samples)) for d in out)
+
+
+def test_pose_distribution_extreme_focal_fails_only_that_roi():
+    import torch
+
+    from eprogdr.pnp import pose_distribution
+    from eprogdr.pnp.distribution import DistributionOptions
+    from eprogdr.pnp.synthetic import make_problems
+
+    p = make_problems(3, 64, seed=0, dtype=torch.float32)
+    K = p.K.clone()
+    K[1, 0, 0] = K[1, 1, 1] = 1e9
+    args = (p.x3d, p.x2d, p.w2d, K, 64)
+    out = pose_distribution(
+        *args, options=DistributionOptions(on_invalid="none"), generator=torch.Generator().manual_seed(0)
+    )
+    assert out[0] is not None and out[1] is None and out[2] is not None
+    with pytest.raises(InputError, match="degenerate PnP problem: RoI 1: "):
+        pose_distribution(*args, generator=torch.Generator().manual_seed(0))
+
+
+# ---------------------------------------------------------------------------------------------
+# distribution files: one-line errors naming the field
+
+
+def _distribution_file(tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
+    from eprogdr.distribution import DetectionDistribution, PoseDistribution, save_distributions
+    from eprogdr.geometry import make_pose, se3_exp
+
+    rng = np.random.default_rng(0)
+    mode = make_pose(np.eye(3), [0.0, 0.0, 0.5])
+    dets = []
+    for i, k in enumerate((4, 3)):
+        logw = np.full(k, -np.log(k))
+        dist = PoseDistribution(
+            obj_id=2,
+            score=0.7,
+            bbox=[1, 2, 30, 40],
+            mode=mode,
+            covariance=np.eye(6) * 1e-4,
+            samples=mode @ se3_exp(rng.normal(scale=0.02, size=(k, 6))),
+            log_weights=logw,
+            log_density=np.zeros(k),
+            cost_at_mode=1.0,
+        )
+        dets.append(DetectionDistribution(0, i, dist))
+    path = tmp_path / "d.npz"
+    save_distributions(path, dets)
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    return path, arrays
+
+
+def _nan_logw(a):
+    a["log_weights"][1, 0] = np.nan
+
+
+def _inf_logw(a):
+    a["log_weights"][0, 1] = np.inf
+
+
+def _big_translation(a):
+    a["mode"][0, 2, 3] = 1e200
+
+
+DISTRIBUTION_FILE_CASES = {
+    "nan log weight": (_nan_logw, "log_weights", "detection 1: sample 0 has log weight nan"),
+    "+inf log weight": (_inf_logw, "log_weights", "detection 0: sample 1 has log weight inf"),
+    "float obj_id 2.9": (
+        lambda a: a.update(obj_id=np.array([2.9, 2.0])),
+        "obj_id",
+        "detection 0: expected an integer id, got 2.9",
+    ),
+    "float im_id": (lambda a: a.update(im_id=np.array([0.0, 1.5])), "im_id", "detection 1"),
+    "string obj_id": (lambda a: a.update(obj_id=np.array(["2", "x"])), "obj_id", "expected integer ids"),
+    "string format_version": (
+        lambda a: a.update(format_version=np.array("one")),
+        "format_version",
+        "expected one integer (1)",
+    ),
+    "float format_version": (
+        lambda a: a.update(format_version=np.array(1.5)),
+        "format_version",
+        "dtype float64",
+    ),
+    "array format_version": (
+        lambda a: a.update(format_version=np.array([1, 1])),
+        "format_version",
+        "shape (2,)",
+    ),
+    "format_version 2": (
+        lambda a: a.update(format_version=np.array(2)),
+        "format_version",
+        "unsupported version 2",
+    ),
+    "translation 1e200": (_big_translation, "mode", "translation of 1e+200 m"),
+    "string score": (lambda a: a.update(score=np.array(["a", "b"])), "score", "expected numbers"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DISTRIBUTION_FILE_CASES))
+def test_distribution_file_hostile_input(tmp_path, case):
+    from eprogdr.distribution import load_distributions
+
+    change, field, text = DISTRIBUTION_FILE_CASES[case]
+    path, arrays = _distribution_file(tmp_path)
+    change(arrays)
+    np.savez(path, **arrays)
+    with pytest.raises(InputError) as e:
+        load_distributions(path)
+    msg = str(e.value)
+    assert e.value.field == field and text in msg and str(path) in msg and "\n" not in msg
+
+
+def test_results_csv_translation_1e200_is_refused(tmp_path):
+    from eprogdr.bop.results import read_results_csv
+
+    csv = tmp_path / "r.csv"
+    csv.write_text("scene_id,im_id,obj_id,score,R,t,time\n0,0,1,1.0,1 0 0 0 1 0 0 0 1,0 0 1e200,-1\n")
+    with pytest.raises(InputError) as e:
+        read_results_csv(csv)
+    assert e.value.field == "t" and "line 2: translation '0 0 1e200' mm is beyond 1e+09 mm" in str(e.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# corrupt meshes
+
+
+def _ascii_box_ply() -> list[str]:
+    import trimesh
+
+    from eprogdr.bop.models import ply_bytes
+
+    return ply_bytes(trimesh.creation.box(), binary=False).decode().split("\n")
+
+
+def _nan_vertex(lines):
+    i = lines.index("end_header") + 1
+    parts = lines[i].split()
+    parts[0] = "nan"
+    lines[i] = " ".join(parts)
+
+
+def _bad_face(lines):
+    lines[-2] = "3 0 1 99"
+
+
+@pytest.mark.parametrize(
+    ("change", "field", "text"),
+    [
+        (_nan_vertex, "vertex", "vertex 0 is [nan, "),
+        (_bad_face, "face", "face 11 is [0, 1, 99]; expected vertex indices in 0..7"),
+    ],
+    ids=["nan vertex", "face index out of range"],
+)
+def test_corrupt_ply_is_refused_in_one_line(tmp_path, change, field, text):
+    lines = _ascii_box_ply()
+    change(lines)
+    ply = tmp_path / "m.ply"
+    ply.write_text("\n".join(lines))
+    res = runner.invoke(eprogdr_app, ["synth", str(tmp_path / "ds"), "--models", str(ply), "--scenes", "1"])
+    assert res.exit_code == 2
+    out = _flat(res.output)
+    assert str(ply) in out and f"{field}: {text}" in out
+    assert not (tmp_path / "ds").exists() or not any((tmp_path / "ds").rglob("*.png"))
+
+
+# ---------------------------------------------------------------------------------------------
+# size bounds
+
+
+@pytest.mark.parametrize(
+    ("num_samples", "text"),
+    [
+        (100_000_000, "100000000 samples x 2 RoI(s) need at least 52.2 GiB, 1.0 GiB available on cpu"),
+        (1e8, "need at least 52.2 GiB"),
+        (2.5, "expected a positive integer, got 2.5"),
+        ("many", "expected a positive integer"),
+    ],
+)
+def test_pose_distribution_num_samples_bound(monkeypatch, num_samples, text):
+    import time
+
+    import torch
+
+    from eprogdr.pnp import distribution as pd
+    from eprogdr.pnp.synthetic import make_problems
+
+    monkeypatch.setattr(pd, "available_memory", lambda device: 2**30)
+    p = make_problems(2, 16, seed=0, dtype=torch.float32)
+    t0 = time.perf_counter()
+    with pytest.raises(InputError) as e:
+        pd.pose_distribution(p.x3d, p.x2d, p.w2d, p.K, num_samples)
+    assert e.value.field == "num_samples" and text in str(e.value)
+    assert time.perf_counter() - t0 < 5.0

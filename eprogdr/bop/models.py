@@ -141,6 +141,26 @@ def _load_mesh(path: Path) -> trimesh.Trimesh:
         ) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0:
         raise InputError("the file holds no triangle mesh with vertices", path=path)
+    verts = np.asarray(mesh.vertices)
+    bad_v = ~np.all(np.isfinite(verts), axis=1)
+    if np.any(bad_v):
+        i = int(np.flatnonzero(bad_v)[0])
+        raise InputError(
+            f"vertex {i} is {verts[i].tolist()}; expected finite coordinates "
+            f"({int(bad_v.sum())} non-finite vertices)",
+            path=path,
+            field="vertex",
+        )
+    faces = np.asarray(mesh.faces)
+    if faces.size:
+        bad_f = np.any((faces < 0) | (faces >= len(verts)), axis=1)
+        if np.any(bad_f):
+            i = int(np.flatnonzero(bad_f)[0])
+            raise InputError(
+                f"face {i} is {faces[i].tolist()}; expected vertex indices in 0..{len(verts) - 1}",
+                path=path,
+                field="face",
+            )
     return mesh
 
 

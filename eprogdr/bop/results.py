@@ -19,6 +19,7 @@ import numpy as np
 
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop.fields import normalize_image_record
+from eprogdr.distribution import MAX_TRANSLATION_M
 from eprogdr.errors import InputError
 from eprogdr.geometry import rotation_error
 from eprogdr.text_files import read_text
@@ -164,6 +165,13 @@ def read_results_csv(path: str | Path, check_timings: bool = True) -> list[PoseE
                 f"line {line_no}: R is not a rotation matrix (error {err:.2e})", path=path, field="R"
             )
         t = _floats(elems[5], 3, path, line_no, "t") / 1000.0
+        if np.max(np.abs(t)) > MAX_TRANSLATION_M:
+            raise InputError(
+                f"line {line_no}: translation {elems[5].strip()!r} mm is beyond "
+                f"{MAX_TRANSLATION_M * 1000:g} mm (expected millimetres)",
+                path=path,
+                field="t",
+            )
         tm = _float(elems[6], path, line_no, "time")
         T = np.eye(4)
         T[:3, :3] = R

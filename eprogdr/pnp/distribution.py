@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -114,6 +115,48 @@ def corrected_weights(w2d: torch.Tensor, n_train_points: int | None) -> torch.Te
     return w2d * math.sqrt(w2d.shape[1] / int(n_train_points))
 
 
+def available_memory(device: torch.device) -> int:
+    """Bytes that can still be allocated on ``device``: free GPU memory, or MemAvailable of the host."""
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 2**63 - 1  # unknown: do not refuse
+
+
+def _check_sample_memory(num_samples, b: int, amis_opts: AMISOptions, device: torch.device) -> int:
+    """``num_samples`` as an int; InputError when the samples of B RoIs cannot fit in memory.
+
+    A low estimate per sample and RoI: the float64 pose [t, q] and its (4, 4) matrix, cost, weights,
+    density and one proposal density per AMIS round.
+    """
+    if (
+        isinstance(num_samples, bool)
+        or not isinstance(num_samples, (int, float, np.integer, np.floating))
+        or not float(num_samples).is_integer()
+        or num_samples < 1
+    ):
+        raise InputError(f"expected a positive integer, got {num_samples!r}", field="num_samples")
+    k = int(num_samples)
+    need = k * b * 8 * (7 + 16 + 4 + 2 * amis_opts.num_iter)
+    free = available_memory(device)
+    if need > free:
+        raise InputError(
+            f"{k} samples x {b} RoI(s) need at least {need / 2**30:.1f} GiB, {free / 2**30:.1f} GiB "
+            f"available on {device.type}; ask for fewer samples (or RoIs per call)",
+            field="num_samples",
+        )
+    return k
+
+
 def sample_posterior(
     x3d: torch.Tensor,
     x2d: torch.Tensor,
@@ -132,6 +175,13 @@ def sample_posterior(
     Invalid RoIs are flagged in ``valid``/``reasons``; their numbers are finite but meaningless.
     """
     check_inputs(x3d, x2d, w2d, K)
+    num_samples = _check_sample_memory(num_samples, x3d.shape[0], options.amis, x3d.device)
+    # Half-precision inputs (a mixed-precision network) are solved and sampled in float32 at least:
+    # a float16 covariance or mode is too coarse to stay positive definite.
+    work = torch.promote_types(x3d.dtype, torch.float32)
+    x3d, x2d, w2d, K = (a.to(work) for a in (x3d, x2d, w2d, K))
+    if bounds is not None:
+        bounds = (bounds[0].to(work), bounds[1].to(work))
     w2d = corrected_weights(w2d, n_train_points)
     amis_opts = dataclasses.replace(options.amis, num_samples=int(num_samples))
     sol = solve_pnp(x3d, x2d, w2d, K, options=dataclasses.replace(options.solver, on_degenerate="flag"),
@@ -250,10 +300,19 @@ def pose_distribution(
         if post.reasons[i]:
             out.append(None)
             continue
-        out.append(PoseDistribution(
-            obj_id=int(obj[i]), score=float(score[i]), bbox=box[i], mode=mode[i], covariance=cov[i],
-            samples=samples[i], log_weights=logw[i], log_density=logd[i], cost_at_mode=float(cost_mode[i]),
-        ))
+        try:
+            dist = PoseDistribution(
+                obj_id=int(obj[i]), score=float(score[i]), bbox=box[i], mode=mode[i], covariance=cov[i],
+                samples=samples[i], log_weights=logw[i], log_density=logd[i],
+                cost_at_mode=float(cost_mode[i]),
+            )
+        except InputError as e:
+            # The solver found a mode, but its numbers do not make a distribution (e.g. a covariance
+            # that is not positive definite at an extreme focal length): that RoI alone is invalid.
+            if options.on_invalid == "raise":
+                raise InputError(f"degenerate PnP problem: RoI {i}: {e}", field="x3d/x2d/w2d") from None
+            dist = None
+        out.append(dist)
     return out
 
 

@@ -112,7 +112,7 @@ def synth_command(
         )
         stats = generate_dataset_stats(out, cfg, show_progress=True, overwrite=overwrite)
     except InputError as e:
-        console.print(f"[red]error:[/] {e}", highlight=False)
+        console.print(f"[red]error:[/] {escape(str(e))}", highlight=False)
         raise typer.Exit(code=2) from None
     except OSError as e:
         # The output folder cannot be written (a file in the way, no permission, disk full): a bad
