@@ -6,6 +6,7 @@ import typer
 
 from eprogdr.metrics.cli import eval_command, gt_results_command
 from eprogdr.synth.cli import synth_command
+from eprogdr.train.cli import train_command
 
 app = typer.Typer(
     no_args_is_help=True, add_completion=False, help="EPRO-GDR: single-view 6D pose estimation."
@@ -13,6 +14,7 @@ app = typer.Typer(
 app.command("synth")(synth_command)
 app.command("eval")(eval_command)
 app.command("gt-results")(gt_results_command)
+app.command("train")(train_command)
 
 if __name__ == "__main__":
     app()

@@ -168,10 +168,12 @@ def sample_posterior(
     generator: torch.Generator | None = None,
     options: DistributionOptions = DistributionOptions(),
     bounds: Bounds | None = None,
+    candidates: torch.Tensor | None = None,
 ) -> PosteriorSamples:
     """Mode, Laplace covariance and AMIS samples with densities for B RoIs at once (no gradient).
 
     x3d (B, N, 3) metres, object frame; x2d (B, N, 2) pixels; w2d (B, N, 2) >= 0; K (B, 3, 3).
+    candidates: extra initial poses for the mode search (``solve_pnp``), (B, 4, 4) or (C, B, 4, 4).
     Invalid RoIs are flagged in ``valid``/``reasons``; their numbers are finite but meaningless.
     """
     check_inputs(x3d, x2d, w2d, K)
@@ -185,7 +187,7 @@ def sample_posterior(
     w2d = corrected_weights(w2d, n_train_points)
     amis_opts = dataclasses.replace(options.amis, num_samples=int(num_samples))
     sol = solve_pnp(x3d, x2d, w2d, K, options=dataclasses.replace(options.solver, on_degenerate="flag"),
-                    bounds=bounds)
+                    bounds=bounds, candidates=candidates)
     dt = options.solver.compute_dtype or x3d.dtype
     lm = options.solver.lm
     with torch.no_grad():
@@ -252,6 +254,7 @@ def pose_distribution(
     generator: torch.Generator | None = None,
     options: DistributionOptions | None = None,
     bounds: Bounds | None = None,
+    candidates: torch.Tensor | None = None,
 ) -> list[PoseDistribution | None]:
     """One :class:`PoseDistribution` of ``T_cam_obj`` per RoI.
 
@@ -265,6 +268,8 @@ def pose_distribution(
         generator: torch.Generator (on the input device) for reproducible samples.
         options: :class:`DistributionOptions`.
         bounds: ``(lb, ub)`` (B, 2) each, projection clamp (None at test time, as EPro-PnP).
+        candidates: extra initial ``T_cam_obj`` (B, 4, 4) or (C, B, 4, 4) competing on cost with EPnP
+            (e.g. a pose from filtered correspondences, or a network's direct pose).
 
     Returns:
         B distributions; ``None`` for an invalid RoI only with ``options.on_invalid == "none"``.
@@ -285,7 +290,7 @@ def pose_distribution(
     else:
         box = _per_roi("bboxes", bboxes, b, 0.0, (4,))
     post = sample_posterior(x3d, x2d, w2d, K, num_samples, n_train_points=n_train_points,
-                            generator=generator, options=options, bounds=bounds)
+                            generator=generator, options=options, bounds=bounds, candidates=candidates)
     bad = [f"RoI {i}: {r}" for i, r in enumerate(post.reasons) if r]
     if bad and options.on_invalid == "raise":
         raise InputError("degenerate PnP problem: " + "; ".join(bad), field="x3d/x2d/w2d")

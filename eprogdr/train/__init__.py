@@ -1,0 +1,1 @@
+"""Training EPRO-GDR: configuration, losses, schedule, checkpoints, the (distributed) training loop."""

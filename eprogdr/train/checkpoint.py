@@ -1,0 +1,51 @@
+"""Training checkpoints: atomic, resumable, and loadable with ``torch.load(weights_only=True)`` only.
+
+A checkpoint is a plain mapping of tensors and Python scalars/containers — model, optimizer and
+scheduler state, step, RNG states, the resolved config and the object list — so the weights-only
+unpickler reads it; anything else in a file (a pickled object) is refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from eprogdr.atomic_io import atomic_path
+from eprogdr.errors import InputError
+
+FORMAT = "eprogdr-checkpoint"
+VERSION = 1
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` (plus the format tag) atomically: a crash never leaves a partial file."""
+    with atomic_path(path) as tmp:
+        torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`; InputError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path=path)
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(
+            f"refused: the file holds pickled Python objects, not only tensors and plain data "
+            f"(weights-only load: {first})",
+            path=path,
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as e:
+        raise InputError(f"not a readable torch checkpoint ({type(e).__name__}: {e})", path=path) from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise InputError(f"not an eprogdr checkpoint (expected a mapping with format {FORMAT!r})", path=path)
+    if data.get("version") != VERSION:
+        raise InputError(
+            f"checkpoint version {data.get('version')!r}, this library reads {VERSION}", path=path
+        )
+    return data

@@ -1,0 +1,208 @@
+"""Training configuration: frozen dataclasses, loadable from YAML/JSON, written resolved into every run.
+
+A file holds any subset of ``network``, ``data``, ``phase1``, ``phase2`` and the top-level fields of
+:class:`TrainConfig`; unknown keys are refused with their path in the file (``phase2.optim.lr``).
+Defaults are the published ones (GDRNPP for phase 1, EPRO-GDR for phase 2); the demo's CPU settings
+live in ``configs/demo.yaml``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from eprogdr.data.roi_dataset import RoiDataConfig
+from eprogdr.errors import InputError
+from eprogdr.net.config import NetworkConfig
+from eprogdr.text_files import load_mapping
+
+Phase = Literal[1, 2]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms (0 switches a term off)."""
+
+    coord: float = 1.0
+    mask_visib: float = 1.0
+    mask_amodal: float = 1.0
+    region: float = 1.0
+    point_matching: float = 1.0
+    centroid: float = 1.0
+    z: float = 1.0
+    kl: float = 0.0
+    rotation: float = 0.0
+    translation: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+                raise InputError(f"expected a number >= 0, got {v!r}", field=f.name)
+
+
+PHASE1_LOSSES = LossWeights()
+"""GDRNPP: coordinates, both masks, regions, symmetric point matching (rotation), centroid and depth."""
+PHASE2_LOSSES = LossWeights(
+    region=0.005, point_matching=0.0, centroid=0.0, z=0.0, kl=0.2, rotation=1.0, translation=1.0
+)
+"""EPRO-GDR: EPro-PnP's KL (0.2), region as a regulariser (0.005), angular loss (1.0) and EPro-PnP v2's
+translation term (1.0) on the differentiable Gauss-Newton step; Patch-PnP's losses off."""
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Ranger (timm ``lookahead_radam``) with GDRNPP's flat-and-anneal schedule.
+
+    The learning rate rises linearly from ``warmup_factor``·lr over ``warmup_steps``, stays flat until
+    ``anneal_point``·max_steps, then follows a cosine to 0 at ``max_steps``.
+    """
+
+    lr: float = 8e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 1000
+    warmup_factor: float = 0.001
+    anneal_point: float = 0.72
+    grad_clip: float = 10.0
+
+
+@dataclass(frozen=True)
+class PhaseConfig:
+    """One training phase. ``batch_size`` is the global batch (split over processes)."""
+
+    batch_size: int = 48
+    max_steps: int = 10000
+    optim: OptimConfig = OptimConfig()
+    losses: LossWeights = PHASE1_LOSSES
+    val_every: int = 500
+    patience: int = 5
+    checkpoint_every: int = 200
+    log_every: int = 20
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run.
+
+    val_scenes: the last ``val_scenes`` scene ids of the split are held out for validation (disjoint
+    scenes); val_max_rois caps the validation RoIs. num_workers: data-loader processes (0: in the
+    training process). threads: torch intra-op threads per process (0: torch's default).
+    time_limit_min: stop (with a checkpoint) after this many minutes of training, 0 = none.
+    num_model_points: points of the point-matching loss (3000 published).
+    """
+
+    network: NetworkConfig = NetworkConfig()
+    data: RoiDataConfig = RoiDataConfig()
+    phase1: PhaseConfig = PhaseConfig()
+    phase2: PhaseConfig = PhaseConfig(
+        batch_size=72, max_steps=4000, optim=OptimConfig(warmup_steps=400), losses=PHASE2_LOSSES
+    )
+    split: str = "train_pbr"
+    val_scenes: int = 2
+    val_max_rois: int = 256
+    num_workers: int = 2
+    threads: int = 0
+    seed: int = 0
+    time_limit_min: float = 0.0
+    num_model_points: int = 3000
+    object_ids: tuple[int, ...] | None = field(default=None)
+
+    def phase(self, phase: int) -> PhaseConfig:
+        return self.phase1 if phase == 1 else self.phase2
+
+
+def _build(cls: type, data: Any, where: str, path: Path | None):
+    """A dataclass ``cls`` from a mapping, recursively, over the defaults of ``cls()``."""
+    return _update(cls(), data, where, path)
+
+
+def _update(base: Any, data: Any, where: str, path: Path | None):
+    if not isinstance(data, dict):
+        raise InputError(f"expected a mapping, got {type(data).__name__}", path=path, field=where or None)
+    hints = typing.get_type_hints(type(base))
+    names = {f.name for f in dataclasses.fields(base)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise InputError(
+            f"unknown option(s) {unknown}; expected some of {sorted(names)}", path=path, field=where or None
+        )
+    changes = {}
+    for key, value in data.items():
+        sub = f"{where}.{key}" if where else key
+        current = getattr(base, key)
+        if dataclasses.is_dataclass(current):
+            changes[key] = _update(current, value, sub, path)
+        else:
+            changes[key] = _convert(hints[key], value, sub, path)
+    try:
+        return dataclasses.replace(base, **changes)
+    except InputError as e:
+        raise InputError(
+            e.detail, path=path, field=f"{where}.{e.field}" if where and e.field else e.field or where or None
+        ) from None
+
+
+def _convert(hint: Any, value: Any, where: str, path: Path | None):
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        return _convert(hint, value, where, path)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise InputError(f"expected a list, got {value!r}", path=path, field=where)
+        return tuple(_convert(args[0], v, where, path) for v in value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise InputError(f"expected true or false, got {value!r}", path=path, field=where)
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"expected an integer, got {value!r}", path=path, field=where)
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise InputError(f"expected a number, got {value!r}", path=path, field=where)
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise InputError(f"expected a string, got {value!r}", path=path, field=where)
+        return value
+    return value
+
+
+def config_from_mapping(data: dict[str, Any], path: Path | None = None) -> TrainConfig:
+    return _build(TrainConfig, data, "", path)
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """A :class:`TrainConfig` from a YAML or JSON file (defaults for what it leaves out)."""
+    path = Path(path)
+    return config_from_mapping(load_mapping(path, "training config"), path)
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    """Plain JSON/YAML-able mapping (tuples as lists) that :func:`config_from_mapping` reads back."""
+
+    def plain(v):
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return v
+
+    def walk(obj):
+        return {
+            f.name: (
+                walk(getattr(obj, f.name))
+                if dataclasses.is_dataclass(getattr(obj, f.name))
+                else plain(getattr(obj, f.name))
+            )
+            for f in dataclasses.fields(obj)
+        }
+
+    return walk(config)
