@@ -66,6 +66,12 @@ def optimize(
         None, "--camera-prior-m", help="... and this translation std (metres)."
     ),
     rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Write the rerun recording scene.rrd."),
+    min_views: int = typer.Option(
+        2,
+        "--min-views",
+        help="Support policy: keep objects seen in at least this many views (fewer if the view group "
+        "has fewer views); 1 keeps every object.",
+    ),
 ) -> None:
     """Fuse the distributions of every scene into a scene estimate."""
     try:
@@ -80,6 +86,7 @@ def optimize(
             camera_prior_deg,
             camera_prior_m,
             rrd,
+            min_views,
         )
     except InputError as exc:
         _fail(exc)
@@ -96,12 +103,19 @@ def _optimize(
     prior_deg: float | None,
     prior_m: float | None,
     rrd: bool,
+    min_views: int = 2,
 ) -> None:
     from eprogdr.bop.results import write_results_csv
     from eprogdr.distribution import load_distributions
     from sceneopt.outputs.export import save_scene_json, scene_to_pose_estimates
     from sceneopt.outputs.report import print_summary
-    from sceneopt.pipeline import CAMERA_MODES, PipelineOptions, build_problems, optimize_scenes
+    from sceneopt.pipeline import (
+        CAMERA_MODES,
+        PipelineOptions,
+        SupportPolicy,
+        build_problems,
+        optimize_scenes,
+    )
 
     if cameras not in CAMERA_MODES:
         raise InputError(f"expected one of {list(CAMERA_MODES)}, got {cameras!r}", field="--cameras")
@@ -113,9 +127,12 @@ def _optimize(
         )
     if prior_deg is not None and cameras != "known":
         raise InputError("camera priors from the dataset need --cameras known", field="--camera-prior-deg")
+    if min_views < 1:
+        raise InputError(f"expected an integer >= 1, got {min_views}", field="--min-views")
     options = PipelineOptions(
         camera_prior_sigma_rot=None if prior_deg is None else math.radians(prior_deg),
         camera_prior_sigma_trans=prior_m,
+        support=SupportPolicy(min_views=min_views),
     )
     ds = _open_dataset(dataset_dir)
     if split not in ds.splits():

@@ -22,6 +22,7 @@ from eprogdr.sources import DistributionSource
 from sceneopt.frontend.options import CAMERA_MODES, PipelineOptions
 from sceneopt.frontend.problems import CameraPrior, SceneReport, build_problems, object_geometry
 from sceneopt.frontend.reassociation import detection_mahalanobis, reassociate
+from sceneopt.frontend.support import SupportPolicy, apply_support_policy
 from sceneopt.frontend.validation import DatasetLike, validate_detections
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate
@@ -32,6 +33,7 @@ __all__ = [
     "PipelineOptions",
     "SceneReport",
     "SolvedScene",
+    "SupportPolicy",
     "build_problems",
     "detection_mahalanobis",
     "distributions_from_source",
@@ -79,7 +81,8 @@ def optimize_scenes(
     options: PipelineOptions | None = None,
     progress: Callable[[SolvedScene], None] | None = None,
 ) -> list[SolvedScene]:
-    """Solve every problem, re-associate, solve again when associations changed.
+    """Solve every problem, re-associate, solve again when associations changed, then keep the
+    objects that ``options.support`` accepts (the others are listed in the report and the notes).
 
     ``progress`` is called after each scene. The estimates list skipped views from the reports.
     """
@@ -100,8 +103,14 @@ def optimize_scenes(
                 problem, detached, attached = new, detached + d, attached + a
                 estimate = solve_scene(problem, method=method, options=solver_options)
         estimate = dataclasses.replace(estimate, skipped_views=report.skipped_views)
+        estimate, dropped = apply_support_policy(estimate, options.support)
         report = dataclasses.replace(
-            report, n_objects=len(problem.objects), detached=detached, attached=attached
+            report,
+            n_objects=len(problem.objects),
+            detached=detached,
+            attached=attached,
+            kept=len(estimate.objects),
+            dropped=dropped,
         )
         solved = SolvedScene(problem, estimate, report, report.build_seconds + time.perf_counter() - t0)
         out.append(solved)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -256,3 +257,33 @@ def test_cli_simulate_is_deterministic(tiny_multiview_dataset, tmp_path):
     assert len(a) == len(b) > 0
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.distribution.samples, y.distribution.samples)
+
+
+def test_support_policy_drops_lone_outliers_and_says_so(exact_run, tiny_multiview_dataset, tmp_path):
+    """A lone outlier detection (one view) is a fused object of its own; the default policy (two
+    views) drops it and the summary names it; --min-views 1 keeps it."""
+    dist, _ = exact_run
+    dets = load_distributions(dist)
+    lone = dets[0]
+    far = lone.distribution.mode.copy()
+    far[:3, 3] += np.array([0.05, -0.04, 0.0])  # 6 cm from the true instance: nothing agrees with it
+    shifted = dataclasses.replace(
+        lone.distribution,
+        mode=far,
+        samples=np.einsum(
+            "ij,njk->nik", far @ np.linalg.inv(lone.distribution.mode), lone.distribution.samples
+        ),
+    )
+    path = tmp_path / "with_outlier.npz"
+    save_distributions(path, [*dets, dataclasses.replace(lone, distribution=shifted)])
+    r = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "default")
+    assert r.exit_code == 0, r.output
+    assert "dropped 1 seen in too few views" in r.output and f"scene {lone.scene_id} obj_id" in r.output
+    r1 = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "all", "--min-views", "1")
+    assert r1.exit_code == 0, r1.output
+    assert "dropped" not in r1.output.split("kept")[-1]
+    n_default = sum(len(s.objects) for s in load_scene_json(tmp_path / "default" / "scene.json"))
+    n_all = sum(len(s.objects) for s in load_scene_json(tmp_path / "all" / "scene.json"))
+    assert n_all == n_default + 1
+    r0 = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "bad", "--min-views", "0")
+    assert r0.exit_code == 2 and "--min-views" in r0.output

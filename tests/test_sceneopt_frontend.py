@@ -15,6 +15,7 @@ from eprogdr.geometry import invert_pose, make_pose, se3_log, so3_exp
 from eprogdr.simulate import SimulatorConfig, simulate_distributions
 from sceneopt.frontend.components import make_detection
 from sceneopt.frontend.ransac import RansacOptions, ransac_pair
+from sceneopt.frontend.support import SupportPolicy
 from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.pipeline import (
     CameraPrior,
@@ -208,10 +209,15 @@ def test_reassociation_detaches_a_detection_far_from_its_object():
         d3, components=tuple(dataclasses.replace(c, T_cam_obj=c.T_cam_obj @ shift) for c in d3.components)
     )
     p = dataclasses.replace(p, detections=(*p.detections[:3], moved))
-    (s,) = optimize_scenes([p], reports)
+    (s,) = optimize_scenes([p], reports, options=PipelineOptions(support=SupportPolicy(min_views=1)))
     assert s.report.detached == 1
     sizes = sorted(len(o.support) for o in s.estimate.objects)
     assert sizes == [1, 3]
+    # The default support policy then drops the detached single-view object, and says so.
+    (s,) = optimize_scenes([p], reports)
+    assert [len(o.support) for o in s.estimate.objects] == [3]
+    assert [(d.obj_id, d.n_views) for d in s.report.dropped] == [(1, 1)]
+    assert any("dropped: seen in 1 view(s)" in n for n in s.estimate.notes)
 
 
 # ----------------------------------------------------------------------------- bad input

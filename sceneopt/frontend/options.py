@@ -11,6 +11,7 @@ from eprogdr.errors import InputError
 from sceneopt.frontend.association import AssociationOptions
 from sceneopt.frontend.components import ComponentOptions
 from sceneopt.frontend.ransac import RansacOptions
+from sceneopt.frontend.support import SupportPolicy
 
 CAMERA_MODES = ("known", "unknown")
 
@@ -29,7 +30,8 @@ class PipelineOptions:
     Mahalanobis, 6 dof; default the 99.9 % χ² quantile). reassociation_rounds: at most this many
     re-solves. front_end: "all" associates and initialises with every component of every detection
     (this project's front-end); "top" with each detection's top component only (CosyPose's, for the
-    baselines): the problem keeps all components either way.
+    baselines): the problem keeps all components either way. support: which solved objects are
+    reported (``sceneopt.frontend.support``; default: seen in at least two views).
     """
 
     component: ComponentOptions = field(default_factory=ComponentOptions)
@@ -44,6 +46,7 @@ class PipelineOptions:
     mahalanobis_threshold: float = float(chi2.ppf(0.999, 6))
     reassociation_rounds: int = 1
     front_end: str = "all"
+    support: SupportPolicy = field(default_factory=SupportPolicy)
 
     def __post_init__(self) -> None:
         rot, trans = self.camera_prior_sigma_rot, self.camera_prior_sigma_trans

@@ -29,6 +29,7 @@ from sceneopt.frontend.components import make_detection
 from sceneopt.frontend.initialization import initialize_unknown_cameras
 from sceneopt.frontend.options import CAMERA_MODES, PipelineOptions
 from sceneopt.frontend.ransac import match_views
+from sceneopt.frontend.support import DroppedObject
 from sceneopt.frontend.validation import DatasetLike, validate_detections
 from sceneopt.problem import SceneProblem, View
 
@@ -40,7 +41,8 @@ class SceneReport:
     skipped_views: views without any detection (left out). view_groups: groups of views solved
     together; free_gauge[g]: group g has no camera prior, so its frame is fixed by a gauge prior on
     ``gauge_views[g]`` (unknown cameras). detached / attached: detections re-associated after the
-    solve. build_seconds: wall time of building this scene's problem.
+    solve. build_seconds: wall time of building this scene's problem. kept / dropped: the objects
+    the support policy kept (a count) and left out.
     """
 
     scene_id: int
@@ -54,6 +56,8 @@ class SceneReport:
     detached: int = 0
     attached: int = 0
     build_seconds: float = 0.0
+    kept: int = 0
+    dropped: tuple[DroppedObject, ...] = ()
 
     @property
     def messages(self) -> list[str]:

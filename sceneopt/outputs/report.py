@@ -18,10 +18,13 @@ def print_summary(console: Console, solved: Sequence[SolvedScene], out: Path, rr
     table = Table(title="sceneopt: scenes")
     # Short headers: the table must fit an 80-column terminal; the caption spells them out.
     table.caption = (
-        "dets: detections; groups: view groups; skipped: views without detections; "
-        "-/+: detections detached/attached by re-association; s: seconds"
+        "dets: detections (one per distribution, outliers included); kept/drop: fused objects kept "
+        "and dropped by the support policy; groups: view groups; skipped: views without detections; "
+        "-/+: detections detached/attached by re-association; error: the factor graph's final error "
+        "(½ Σ squared whitened residuals; a fit measure within one scene, lower is better); "
+        "s: seconds (build + solve)"
     )
-    for col in ("scene", "views", "dets", "objects", "groups", "skipped", "-/+", "error", "s"):
+    for col in ("scene", "views", "dets", "kept", "drop", "groups", "skipped", "-/+", "error", "s"):
         table.add_column(col, justify="right", no_wrap=True)
     for s in solved:
         r, e = s.report, s.estimate
@@ -30,6 +33,7 @@ def print_summary(console: Console, solved: Sequence[SolvedScene], out: Path, rr
             str(r.n_views),
             str(r.n_detections),
             str(len(e.objects)),
+            str(len(r.dropped)),
             str(len(e.view_groups)),
             ",".join(map(str, r.skipped_views)) or "-",
             f"-{r.detached}/+{r.attached}",
@@ -39,6 +43,14 @@ def print_summary(console: Console, solved: Sequence[SolvedScene], out: Path, rr
     console.print(table)
     for s in solved:
         for msg in s.report.messages:
-            console.print(f"[yellow]note:[/] {msg}", highlight=False)
+            console.print(f"note: {msg}", style="yellow", markup=False, highlight=False)
+    kept = sum(len(s.estimate.objects) for s in solved)
+    dropped = [(s.report.scene_id, d) for s in solved for d in s.report.dropped]
+    line = f"kept {kept} objects"
+    if dropped:
+        line += f", dropped {len(dropped)} seen in too few views (--min-views): " + "; ".join(
+            f"scene {sid} obj_id {d.obj_id} ({d.n_views} view, score {d.score:.2f})" for sid, d in dropped
+        )
+    console.print(line, markup=False, highlight=False)
     files = ["scene.json", "results.csv"] + (["scene.rrd"] if rrd else [])
-    console.print(f"wrote {', '.join(str(out / f) for f in files)}", highlight=False)
+    console.print(f"wrote {', '.join(str(out / f) for f in files)}", markup=False, highlight=False)
