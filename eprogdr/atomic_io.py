@@ -43,6 +43,13 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         # After the writer: one that replaced the temporary file would have reset its mode.
         os.chmod(tmp_path, mode)
         os.replace(tmp_path, path)
+    except OSError as e:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        if e.filename is not None and Path(e.filename) == tmp_path:
+            # A full disk or a lost folder: name the file the user asked for, not the temporary one.
+            raise OSError(e.errno, e.strerror, str(path)) from e
+        raise
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()

@@ -7,6 +7,7 @@ refusal, the message (one line, naming the file, field or argument). ``CASES`` c
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -497,3 +498,134 @@ def test_pose_distribution_num_samples_bound(monkeypatch, num_samples, text):
         pd.pose_distribution(p.x3d, p.x2d, p.w2d, p.K, num_samples)
     assert e.value.field == "num_samples" and text in str(e.value)
     assert time.perf_counter() - t0 < 5.0
+
+
+# ---------------------------------------------------------------------------------------------
+# children die with their parent
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and b"resource_tracker" not in cmdline:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_synth_workers_die_when_the_parent_is_terminated(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [
+        sys.executable,
+        "-m",
+        "eprogdr.cli",
+        "synth",
+        str(tmp_path / "ds"),
+        "--workers",
+        "2",
+        "--scenes",
+        "6",
+        "--views",
+        "8",
+        "--width",
+        "320",
+        "--height",
+        "240",
+    ]
+    parent = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2:
+            time.sleep(0.2)
+            workers = _children(parent.pid)
+        assert len(workers) >= 2, "the workers did not start"
+        time.sleep(1.0)  # let them get into their first scene
+        parent.send_signal(signal.SIGTERM)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "workers outlived their parent"
+    finally:
+        for pid in [parent.pid, *_children(parent.pid)]:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        parent.wait(timeout=10)
+
+
+# ---------------------------------------------------------------------------------------------
+# a full disk: one line, no temporary file left
+
+
+@pytest.fixture
+def full_disk(monkeypatch):
+    """Every file write through eprogdr.atomic_io fails half-way with ENOSPC (after ``allow`` writes)."""
+    import errno
+
+    state = {"allow": 0}
+    real = Path.write_bytes
+
+    def write_bytes(self, data):
+        if state["allow"] > 0:
+            state["allow"] -= 1
+            return real(self, data)
+        real(self, data[: len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_bytes", write_bytes)
+    return state
+
+
+def _leftovers(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if ".tmp" in p.name or p.name.endswith(".partial")]
+
+
+def test_full_disk_gt_results(synth_test_split, tmp_path, full_disk):
+    out = tmp_path / "o" / "gt.csv"
+    out.parent.mkdir()
+    res = runner.invoke(eprogdr_app, ["gt-results", "--dataset", str(synth_test_split), "--out", str(out)])
+    assert res.exit_code == 2 and (res.exception is None or isinstance(res.exception, SystemExit))
+    assert f"error: {out}: cannot write the output (No space left on device)" in _flat(res.output)
+    assert list(out.parent.iterdir()) == []
+
+
+def test_full_disk_eval_out(synth_test_split, tmp_path, full_disk):
+    full_disk["allow"] = 1  # the results CSV
+    csv = _gt_csv(synth_test_split, tmp_path)
+    out = tmp_path / "s.json"
+    res = runner.invoke(
+        eprogdr_app, ["eval", "--dataset", str(synth_test_split), "--results", str(csv), "--out", str(out)]
+    )
+    assert res.exit_code == 2 and "cannot write the output (No space left on device)" in _flat(res.output)
+    assert not out.exists() and _leftovers(tmp_path) == []
+
+
+def test_full_disk_synth(tmp_path, full_disk):
+    full_disk["allow"] = 12  # models, camera, and the first images of the scene
+    out = tmp_path / "ds"
+    res = runner.invoke(
+        eprogdr_app, ["synth", str(out), "--scenes", "1", "--views", "2", "--width", "48", "--height", "36"]
+    )
+    assert res.exit_code == 2 and "No space left on device" in _flat(res.output)
+    assert len(res.output.strip().splitlines()) == 1
+    assert _leftovers(out) == []

@@ -112,7 +112,7 @@ def synth_command(
         )
         stats = generate_dataset_stats(out, cfg, show_progress=True, overwrite=overwrite)
     except InputError as e:
-        console.print(f"[red]error:[/] {escape(str(e))}", highlight=False)
+        console.print(f"[red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         raise typer.Exit(code=2) from None
     except OSError as e:
         # The output folder cannot be written (a file in the way, no permission, disk full): a bad
@@ -121,6 +121,7 @@ def synth_command(
         console.print(
             f"[red]error:[/] {escape(str(where))}: cannot write the output ({escape(str(e.strerror or e))})",
             highlight=False,
+            soft_wrap=True,
         )
         raise typer.Exit(code=2) from None
     rate = stats.images_written / stats.seconds if stats.seconds > 0 else 0.0

@@ -15,9 +15,13 @@ complete scenes of the same fingerprint, deletes half-written ``.partial`` folde
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
+import re
 import shutil
+import signal
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -113,8 +117,14 @@ def _generate_one(
     tmp = split_dir / f".{_scene_name(scene_id)}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
-    write_scene(ctx, scene_id, tmp, on_image)
-    atomic_write_text(tmp / SCENE_MARKER, _marker_text(fingerprint, scene_id))
+    try:
+        write_scene(ctx, scene_id, tmp, on_image)
+        atomic_write_text(tmp / SCENE_MARKER, _marker_text(fingerprint, scene_id))
+    except OSError:
+        # A full disk or a lost folder: leave no half-written scene behind (an interrupt keeps it for
+        # the next run to replace, as it does not free the space either way).
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if final.exists():  # a scene of another configuration, replaced with --overwrite
         old = split_dir / f".{_scene_name(scene_id)}.old"
         if old.exists():
@@ -130,7 +140,25 @@ def _generate_one(
 _WORKER: dict[str, SceneContext] = {}
 
 
-def _worker_init(ctx: SceneContext) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), however the
+    parent ends (SIGTERM, SIGKILL, a crash); exit now if the parent is already gone. No-op elsewhere."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _worker_init(ctx: SceneContext, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     _WORKER["ctx"] = ctx
 
 
@@ -184,6 +212,11 @@ def _models_conflict(models_dir: Path, models: list[ObjectModel]) -> str | None:
     if not models_dir.exists():
         return None
     if not (models_dir / MODELS_INFO).is_file():
+        # write_models writes models_info.json last: without it, a folder of nothing but model files
+        # is an earlier run's that stopped (a full disk), to be written again.
+        names = [p.name for p in models_dir.iterdir()]
+        if all(re.fullmatch(r"obj_\d{6}\.(ply|png)|\..*\.tmp.*", n) for n in names):
+            return None
         return f"it exists but has no {MODELS_INFO}"
     ids = [m.obj_id for m in models]
     try:
@@ -277,8 +310,8 @@ def _plan_dataset_files(
         old_text = read_text(info_path)
         info = None if section in old_text else old_text.rstrip("\n") + "\n\n" + section
     return _DatasetFilesPlan(
-        write_models=replace_models or not (out / "models").exists(),
-        write_eval_models=replace_models or not (out / "models_eval").exists(),
+        write_models=replace_models or not (out / "models" / MODELS_INFO).exists(),
+        write_eval_models=replace_models or not (out / "models_eval" / MODELS_INFO).exists(),
         write_camera=write_camera,
         dataset_info=info,
     )
@@ -350,6 +383,13 @@ _BYTES_PER_PIXEL_LOW = 0.5
 _MAX_SCENE_ID = 999_999  # BOP scene folders are named with six digits
 
 
+def _size(n: float) -> str:
+    for unit, scale in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n / 2**10:.1f} KiB"
+
+
 def _check_size(out: Path, config: SynthConfig, n_new: int) -> None:
     """Refuse, before anything is written, a request the disk cannot hold (the estimate in the message)."""
     need = n_new * config.images_in_scene * config.width * config.height * _BYTES_PER_PIXEL_LOW
@@ -360,7 +400,7 @@ def _check_size(out: Path, config: SynthConfig, n_new: int) -> None:
     if need > free:
         raise InputError(
             f"{n_new} scene(s) x {config.images_in_scene} images at {config.width}x{config.height} px "
-            f"need at least {need / 2**30:.1f} GiB; {probe} has {free / 2**30:.1f} GiB free",
+            f"need at least {_size(need)}; {probe} has {_size(free)} free",
             field="n_scenes (--scenes)",
         )
     if config.n_scenes - 1 > _MAX_SCENE_ID:
@@ -418,7 +458,7 @@ def generate_dataset_stats(
                 max_workers=min(config.workers, len(todo)),
                 mp_context=get_context("spawn"),
                 initializer=_worker_init,
-                initargs=(ctx,),
+                initargs=(ctx, os.getpid()),  # workers die with this process (SIGTERM, SIGKILL)
             ) as pool:
                 futures = [pool.submit(_worker_scene, split_dir, s, fingerprint) for s in todo]
                 for fut in as_completed(futures):
