@@ -216,20 +216,80 @@ def read_models(models_dir: str | Path, obj_ids: Sequence[int] | None = None) ->
     return out
 
 
+#: Largest bounding-box side, in file units, above which a user mesh is read as millimetres: an
+#: object more than 3 m across is implausible for 6D pose estimation, one under 3 mm too.
+MM_GUESS_EXTENT = 3.0
+
+
+def guess_mesh_units(path: str | Path) -> tuple[str, str]:
+    """("m" or "mm", a one-line reason) for a mesh file whose units were not given, from its size.
+
+    BOP models and most CAD exports are in millimetres; a mesh read in the wrong unit is 1000x too
+    big or small, which shows up only later (as depths out of range), so the guess is stated.
+    """
+    path = Path(path)
+    extent = float(np.max(np.ptp(np.asarray(_load_mesh(path).vertices, dtype=np.float64), axis=0)))
+    if extent > MM_GUESS_EXTENT:
+        return "mm", (
+            f"{path.name} is {extent:.4g} units across: read as millimetres ({extent / 1000:.3g} m); "
+            "pass --mesh-units m if it is in metres"
+        )
+    return "m", (
+        f"{path.name} is {extent:.4g} units across: read as metres; "
+        "pass --mesh-units mm if it is in millimetres"
+    )
+
+
+def user_mesh_symmetries(
+    mesh_path: str | Path, obj_id: int, symmetries_path: str | Path | None = None
+) -> tuple[np.ndarray, tuple[tuple[np.ndarray, np.ndarray], ...], Path | None]:
+    """The symmetries of a user mesh from a BOP ``models_info.json``-style file (millimetres).
+
+    The file is ``symmetries_path`` if given, else a ``models_info.json`` beside the mesh, else
+    there are none. Its entry is the one of ``obj_id`` parsed from the mesh name (``obj_000005.ply``
+    -> 5) when listed, else its only entry. Returns (discrete (S, 4, 4) in metres, continuous
+    (axis, offset m), the file used or None).
+    """
+    mesh_path = Path(mesh_path)
+    path = Path(symmetries_path) if symmetries_path is not None else mesh_path.parent / MODELS_INFO
+    if symmetries_path is None and not path.is_file():
+        return np.zeros((0, 4, 4)), (), None
+    if not path.is_file():
+        raise InputError("symmetries file not found", path=path, field="--symmetries")
+    info = read_models_info(path)
+    stem = mesh_path.stem
+    named = int(stem[4:]) if stem.startswith("obj_") and stem[4:].isdigit() else None
+    if named is not None and named in info:
+        key = named
+    elif len(info) == 1:
+        key = next(iter(info))
+    else:
+        raise InputError(
+            f"cannot tell which entry describes {mesh_path.name}: it lists obj_ids {sorted(info)}; name the "
+            "mesh obj_XXXXXX.ply or give a file with one entry",
+            path=path,
+        )
+    disc, cont = _parse_symmetries(info[key], key, path)
+    return disc, cont, path
+
+
 def load_user_mesh(
     path: str | Path,
     obj_id: int,
-    units: str = "m",
+    units: str | None = "m",
     symmetries_discrete: np.ndarray | Sequence[np.ndarray] = (),
     symmetries_continuous: Sequence[tuple[np.ndarray, np.ndarray]] = (),
 ) -> ObjectModel:
     """Load any mesh trimesh reads (PLY, OBJ, GLB, ...) as an ObjectModel in metres.
 
-    ``units`` is the unit of the file: "m" (default), "cm" or "mm". Diameter and bounding box
+    ``units`` is the unit of the file: "m" (default), "cm" or "mm", or None to guess it from the
+    size (``guess_mesh_units``). Diameter and bounding box
     are computed from the vertices. Symmetries are given by the caller in metres in the model
     frame: discrete ones (S, 4, 4) without the identity, continuous ones as (axis, offset).
     """
     path = Path(path)
+    if units is None:
+        units, _ = guess_mesh_units(path)
     if units not in _UNITS:
         raise InputError(f"expected units 'm', 'cm' or 'mm', got {units!r}", field="units")
     mesh = _load_mesh(path)

@@ -63,6 +63,38 @@ def build_config(
     return base.replace(**changes)
 
 
+def _mesh_settings(
+    cfg: SynthConfig, mesh_units: str | None, symmetries: Path | None, config: Path | None, console: Console
+) -> SynthConfig:
+    """--mesh-units and --symmetries applied to a mesh file; without units, a stated guess."""
+    from eprogdr.bop.models import guess_mesh_units, user_mesh_symmetries
+    from eprogdr.text_files import load_mapping
+
+    mesh = cfg.models_path if cfg.models_path is not None and not Path(cfg.models_path).is_dir() else None
+    if mesh is None:
+        if mesh_units not in (None, "mm") or symmetries is not None:
+            # A BOP models folder is in millimetres and lists its own symmetries.
+            raise InputError(
+                "--mesh-units and --symmetries apply to a --models mesh file (a BOP models folder is "
+                "in mm with its own models_info.json)",
+                field="--mesh-units" if symmetries is None else "--symmetries",
+            )
+        return cfg
+    if mesh_units is not None and mesh_units not in ("mm", "m"):
+        raise InputError(f"expected mm or m, got {mesh_units!r}", field="--mesh-units")
+    in_file = config is not None and "mesh_units" in load_mapping(config, "synth config file")
+    if mesh_units is None and not in_file:
+        mesh_units, why = guess_mesh_units(mesh)
+        console.print(f"mesh units: {why}", markup=False, highlight=False)
+    changes: dict = {} if mesh_units is None else {"mesh_units": mesh_units}
+    if symmetries is not None:
+        changes["symmetries_path"] = symmetries
+    _, _, used = user_mesh_symmetries(mesh, 1, symmetries if symmetries is not None else cfg.symmetries_path)
+    if used is not None:
+        console.print(f"symmetries: from {used}", markup=False, highlight=False)
+    return cfg.replace(**changes)
+
+
 def synth_command(
     out: Path = typer.Argument(
         ..., help="Dataset folder to write (or to complete: finished scenes are kept)."
@@ -82,7 +114,18 @@ def synth_command(
     height: int | None = typer.Option(None, "--height", help="Image height in pixels (default 480)."),
     objects: str | None = typer.Option(None, "--objects", help="Comma-separated demo object ids (1-6)."),
     models: Path | None = typer.Option(
-        None, "--models", help="A BOP models/ folder or a mesh file (PLY/OBJ/GLB, metres) to use instead."
+        None, "--models", help="A BOP models/ folder or a mesh file (PLY/OBJ/GLB) to use instead."
+    ),
+    mesh_units: str | None = typer.Option(
+        None,
+        "--mesh-units",
+        help="Units of a --models mesh file: mm or m (default: guessed from its size, and said).",
+    ),
+    symmetries: Path | None = typer.Option(
+        None,
+        "--symmetries",
+        help="BOP models_info.json-style file with the --models mesh's symmetries (default: a "
+        "models_info.json beside the mesh, if any).",
     ),
     workers: int | None = typer.Option(
         None, "--workers", help="Processes rendering scenes in parallel (default 1)."
@@ -110,6 +153,7 @@ def synth_command(
             workers=workers,
             config=config,
         )
+        cfg = _mesh_settings(cfg, mesh_units, symmetries, config, console)
         stats = generate_dataset_stats(out, cfg, show_progress=True, overwrite=overwrite)
     except InputError as e:
         console.print(f"[red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)

@@ -40,7 +40,9 @@ class SynthConfig:
     n_scenes: scene ids 0 .. n_scenes-1. images_per_scene (train_pbr) / views (test): images per scene.
     width, height, hfov_deg: the camera (square pixels, principal point at the centre).
     object_ids: demo objects to use (None = all); models_path: a BOP ``models/`` folder or a mesh file
-    (PLY/OBJ/GLB, units ``mesh_units``, obj_id 1) used instead of the demo objects.
+    (PLY/OBJ/GLB, units ``mesh_units``, obj_id 1) used instead of the demo objects; its symmetries
+    come from ``symmetries_path`` (a BOP ``models_info.json``-style file, mm) or from a
+    ``models_info.json`` beside the mesh, else it has none.
     objects_per_scene, distractors_per_scene: inclusive count ranges.
     depth_scale: raw depth PNG value x depth_scale = mm. noise_std, blur_sigma: ranges of the image
     effects (8-bit units, pixels); light_intensity, ambient: ranges of the random lighting.
@@ -58,6 +60,7 @@ class SynthConfig:
     object_ids: tuple[int, ...] | None = None
     models_path: Path | None = None
     mesh_units: str = "m"
+    symmetries_path: Path | None = None
     objects_per_scene: tuple[int, int] = (5, 10)
     distractors_per_scene: tuple[int, int] = (2, 5)
     depth_scale: float = 0.1
@@ -73,8 +76,9 @@ class SynthConfig:
             v = getattr(self, name)
             if isinstance(v, list):
                 object.__setattr__(self, name, tuple(v))
-        if isinstance(self.models_path, str):
-            object.__setattr__(self, "models_path", Path(self.models_path))
+        for name in ("models_path", "symmetries_path"):
+            if isinstance(getattr(self, name), str):
+                object.__setattr__(self, name, Path(getattr(self, name)))
         if self.split not in SPLITS:
             raise InputError(f"expected one of {list(SPLITS)}, got {self.split!r}", field="split")
         for name in ("n_scenes", "images_per_scene", "views", "width", "height", "seed", "workers"):
@@ -139,7 +143,8 @@ class SynthConfig:
     def fingerprint(self, models_digest: str) -> str:
         """Hash of what a scene's files depend on: every field but n_scenes and workers, plus the models."""
         d = self.to_dict()
-        for k in ("n_scenes", "workers", "models_path"):
+        # The models digest covers what models_path and symmetries_path point at.
+        for k in ("n_scenes", "workers", "models_path", "symmetries_path"):
             d.pop(k)
         d["generator_version"] = GENERATOR_VERSION
         d["models"] = models_digest

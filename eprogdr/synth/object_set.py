@@ -6,7 +6,14 @@ import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
-from eprogdr.bop.models import MODELS_INFO, load_user_mesh, models_info_entry, ply_bytes, read_models
+from eprogdr.bop.models import (
+    MODELS_INFO,
+    load_user_mesh,
+    models_info_entry,
+    ply_bytes,
+    read_models,
+    user_mesh_symmetries,
+)
 from eprogdr.bop.records import ObjectModel
 from eprogdr.errors import InputError
 from eprogdr.synth.config import SynthConfig
@@ -21,7 +28,8 @@ def load_object_set(config: SynthConfig) -> list[ObjectModel]:
     """The models named by ``config`` (metres), sorted by obj_id.
 
     ``models_path`` may be a BOP models folder (with ``models_info.json``) or a mesh file (PLY, OBJ,
-    GLB, ...; obj_id 1, no symmetry, units ``mesh_units``); otherwise the demo objects
+    GLB, ...; obj_id 1, units ``mesh_units``, symmetries from ``symmetries_path`` or a
+    ``models_info.json`` beside it); otherwise the demo objects
     (``object_ids``, or all of them).
     """
     if config.models_path is not None:
@@ -32,7 +40,8 @@ def load_object_set(config: SynthConfig) -> list[ObjectModel]:
             return [m for _, m in sorted(read_models(path).items())]
         if not path.exists():
             raise InputError("no such models folder or mesh file", path=path, field="models")
-        return [load_user_mesh(path, 1, units=config.mesh_units)]
+        disc, cont, _ = user_mesh_symmetries(path, 1, config.symmetries_path)
+        return [load_user_mesh(path, 1, config.mesh_units, disc, cont)]
     models = demo_objects()
     if config.object_ids is None:
         return models
