@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import rerun as rr
@@ -11,7 +13,7 @@ from rerun.chunk import RrdReader
 from eprogdr.bop.records import ObjectModel
 from eprogdr.distribution import PoseDistribution
 from eprogdr.geometry import invert_pose, make_pose, se3_exp
-from sceneopt.outputs.viz import TIMELINE, VizOptions, save_scenes_rrd, scene_root
+from sceneopt.outputs.viz import TIMELINE, VizOptions, save_scenes_rrd, scene_root, visible_ellipsoid
 from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
@@ -121,7 +123,10 @@ def _column(store, entity: str, component: str) -> list[dict]:
 def test_rrd_holds_entities_and_poses(tmp_path):
     problem, estimate, T_init, T_world_obj, T_world_cams = _scene()
     path = save_scenes_rrd(
-        tmp_path / "scene.rrd", [(problem, estimate)], models={3: _model()}, options=VizOptions(max_samples=5)
+        tmp_path / "scene.rrd",
+        [(problem, estimate)],
+        models={3: _model()},
+        options=VizOptions(max_samples=5, ellipsoid_min_size=0.0),
     )
     assert path.is_file() and not list(tmp_path.glob(".*tmp*"))
     store = RrdReader(path).store()
@@ -152,14 +157,16 @@ def test_rrd_holds_entities_and_poses(tmp_path):
     np.testing.assert_allclose(R, T_world_cams[1][:3, :3], atol=1e-6)
 
     K = (
-        np.array(_column(store, cam1, "Pinhole:image_from_camera")[0]["Pinhole:image_from_camera"][0])
+        np.array(
+            _column(store, f"{cam1}/pinhole", "Pinhole:image_from_camera")[0]["Pinhole:image_from_camera"][0]
+        )
         .reshape(3, 3)
         .T
     )
     np.testing.assert_allclose(K, problem.views[0].K)
-    # Covariance ellipsoid: 1-sigma half sizes of the translation block.
+    # Covariance ellipsoid: 3-sigma half sizes of the translation block (no magnification asked).
     halves = _column(store, f"{obj}/covariance", "Ellipsoids3D:half_sizes")[0]["Ellipsoids3D:half_sizes"][0]
-    np.testing.assert_allclose(sorted(halves), [1e-3, 2e-3, 3e-3], rtol=1e-5)
+    np.testing.assert_allclose(sorted(halves), [3e-3, 6e-3, 9e-3], rtol=1e-5)
     samples = _column(store, f"{cam1}/detections/det_00000/samples", "Points3D:positions")[0][
         "Points3D:positions"
     ]
@@ -183,3 +190,47 @@ def test_rerun_viewer_ships_with_the_sdk():
 
     out = subprocess.run([*rerun_command(), "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and rr.__version__ in out.stdout
+
+
+def test_recording_layout_blueprint_id_and_ground_truth(tmp_path):
+    """Samples/components beside (not under) the pinhole; a blueprint; a fresh id per run; GT;
+    the ellipsoid at a stated σ level, magnified (and saying so) when it would be invisible."""
+    problem, estimate, _, T_world_obj, _ = _scene()
+    tiny = dataclasses.replace(estimate.objects[0], covariance=np.eye(6) * 1e-8)  # 3σ = 0.3 mm
+    estimate = dataclasses.replace(estimate, objects=(tiny,))
+    gt = {7: [(3, T_world_obj @ make_pose(np.eye(3), [0.0, 0.0, 0.01]))]}
+    a = save_scenes_rrd(tmp_path / "a.rrd", [(problem, estimate)], models={3: _model()}, ground_truth=gt)
+    b = save_scenes_rrd(tmp_path / "b.rrd", [(problem, estimate)], models={3: _model()})
+    ids = [RrdReader(p).recordings()[0].recording_id for p in (a, b)]
+    assert ids[0] != ids[1] and "sceneopt" not in ids
+    assert RrdReader(a).blueprints(), "the recording carries its blueprint"
+    store = RrdReader(a).store()
+    entities = set(store.schema().entity_paths())
+    root = f"/{scene_root(7)}/world"
+    pinholes = {e.rsplit("/", 1)[0] for e in entities if e.endswith("/pinhole")}
+    assert pinholes == {f"{root}/cameras/view_000001", f"{root}/cameras/view_000002"}
+    # Nothing 3D under a pinhole entity (the viewer would not draw it).
+    under = [e for e in entities if "/pinhole/" in e and "detections" in e]
+    assert not under
+    assert f"{root}/ground_truth/gt_0000/box" in entities
+    gt_t = _column(store, f"{root}/ground_truth/gt_0000", "Transform3D:translation")[0]
+    np.testing.assert_allclose(gt_t["Transform3D:translation"][0], gt[7][0][1][:3, 3], atol=1e-6)
+    cov = _column(store, f"{root}/objects/obj_0000/covariance", "Ellipsoids3D:half_sizes")[0]
+    assert max(cov["Ellipsoids3D:half_sizes"][0]) >= 0.01 - 1e-9
+    labels = _column(store, f"{root}/objects/obj_0000/covariance", "Ellipsoids3D:labels")[0]
+    assert labels["Ellipsoids3D:labels"] == ["3σ translation ×100"]
+
+
+def test_missing_image_is_a_note(tmp_path):
+    problem, estimate, *_ = _scene()
+    views = tuple(dataclasses.replace(v, image_path=tmp_path / "gone.png") for v in problem.views)
+    notes: list[str] = []
+    save_scenes_rrd(tmp_path / "c.rrd", [(dataclasses.replace(problem, views=views), estimate)], notes=notes)
+    assert len(notes) == 2 and "gone.png not found" in notes[0]
+
+
+def test_visible_ellipsoid_states_its_magnification():
+    halves, _, mag = visible_ellipsoid(np.eye(3) * 1e-6, sigma=3.0, min_size=0.01)
+    assert mag == 10 and np.allclose(halves, 0.03)
+    halves, _, mag = visible_ellipsoid(np.eye(3) * 1e-4, sigma=3.0, min_size=0.01)
+    assert mag == 1 and np.allclose(halves, 0.03)

@@ -13,7 +13,9 @@ if TYPE_CHECKING:
     from sceneopt.pipeline import SolvedScene
 
 
-def print_summary(console: Console, solved: Sequence[SolvedScene], out: Path, rrd: bool) -> None:
+def print_summary(
+    console: Console, solved: Sequence[SolvedScene], out: Path, rrd: bool, notes: Sequence[str] = ()
+) -> None:
     """The summary table of ``sceneopt optimize``, its notes and the files written."""
     table = Table(title="sceneopt: scenes")
     # Short headers: the table must fit an 80-column terminal; the caption spells them out.
@@ -44,6 +46,8 @@ def print_summary(console: Console, solved: Sequence[SolvedScene], out: Path, rr
     for s in solved:
         for msg in s.report.messages:
             console.print(f"note: {msg}", style="yellow", markup=False, highlight=False)
+    for msg in notes:
+        console.print(f"note: {msg}", style="yellow", markup=False, highlight=False)
     kept = sum(len(s.estimate.objects) for s in solved)
     dropped = [(s.report.scene_id, d) for s in solved for d in s.report.dropped]
     line = f"kept {kept} objects"

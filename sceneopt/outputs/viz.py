@@ -1,19 +1,25 @@
-"""Rerun logging of a fused scene: cameras, images, detections' samples, objects, covariances.
+"""Rerun logging of a fused scene: cameras, images, detections' samples, objects, covariances, GT.
 
 Entity layout, per scene (``root = scene_{scene_id:06d}``), world frame Z up:
 
-- ``{root}/world/cameras/view_{id}``: ``Transform3D`` = ``T_world_cam`` (per solver step), a static
-  ``Pinhole`` (OpenCV RDF) and, under ``.../image``, the view's RGB image.
+- ``{root}/world/cameras/view_{id}``: ``Transform3D`` = ``T_world_cam`` (per solver step); under it
+  ``pinhole`` (a static ``Pinhole``, OpenCV RDF) with the view's RGB ``pinhole/image``.
 - ``{root}/world/cameras/view_{id}/detections/det_{i}``: the detection's pose samples (object origins
   in the camera frame), coloured by label, sized by weight; component means as labelled points.
+  They sit beside the pinhole, not under it: 3D content under a pinhole is drawn by no 3D view.
 - ``{root}/world/objects/obj_{k}``: ``Transform3D`` = ``T_world_obj`` (per solver step), with a static
-  ``mesh`` child (model frame) and a ``covariance`` child: the 1-σ translation ellipsoid in the
-  object (body) frame, which is where GTSAM's ``v`` block of the 6x6 covariance lives.
+  ``mesh`` child (model frame), a labelled ``box`` and a ``covariance`` child: the translation
+  ellipsoid at ``VizOptions.ellipsoid_sigma`` σ in the object (body) frame, where GTSAM's ``v``
+  block of the 6x6 covariance lives; an ellipsoid smaller than ``ellipsoid_min_size`` is magnified
+  by a power of ten, and its label states the σ level and the magnification.
+- ``{root}/world/ground_truth/gt_{k}``: the dataset's ground-truth objects (grey boxes), when given,
+  in the estimate's world frame.
 - ``{root}/summary``: a markdown text document with the scene's objects and cameras.
 
-The solver history goes on the ``solver_step`` sequence timeline (0 = initial state), so the
-optimization can be scrubbed. Files are written atomically: the recording is saved to a
-temporary path and renamed when complete.
+The recording carries a blueprint: one tab per scene with its 3D view and one image view per camera,
+so scenes never overlap. Each recording has its own id, so a second run opened in a running viewer
+does not merge into the first. The solver history goes on the ``solver_step`` sequence timeline
+(0 = initial state), so the optimization can be scrubbed. Files are written atomically.
 """
 
 from __future__ import annotations
@@ -24,15 +30,18 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from eprogdr.atomic_io import atomic_path
-from eprogdr.bop.records import ObjectModel
+from eprogdr.bop.records import ObjectModel, Scene
+from eprogdr.geometry import invert_pose
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate
 
@@ -63,12 +72,15 @@ def label_color(obj_id: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class VizOptions:
-    """What to log. ``max_samples``: pose samples logged per detection (highest weight first)."""
+    """What to log. ``max_samples``: pose samples logged per detection (highest weight first).
+    ``ellipsoid_sigma``: σ level of the covariance ellipsoids; ``ellipsoid_min_size`` (m): smaller
+    ellipsoids are magnified by a power of ten (stated in their label) so that they can be seen."""
 
     max_samples: int = 64
     log_images: bool = True
     log_samples: bool = True
-    ellipsoid_sigma: float = 1.0
+    ellipsoid_sigma: float = 3.0
+    ellipsoid_min_size: float = 0.01
     app_id: str = "sceneopt"
 
 
@@ -89,6 +101,20 @@ def _covariance_ellipsoid(cov_vv: np.ndarray, sigma: float) -> tuple[np.ndarray,
     if np.linalg.det(vecs) < 0:
         vecs[:, 0] = -vecs[:, 0]
     return sigma * np.sqrt(np.clip(vals, 0.0, None)), Rotation.from_matrix(vecs).as_quat()
+
+
+def visible_ellipsoid(
+    cov_vv: np.ndarray, sigma: float, min_size: float
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """(half sizes, quaternion xyzw, magnification): the σ-ellipsoid, scaled by the smallest power
+    of ten that makes its largest half axis at least ``min_size`` (1 if it already is)."""
+    halves, quat = _covariance_ellipsoid(cov_vv, sigma)
+    big = float(halves.max())
+    mag = 1
+    if big > 0:
+        while big * mag < min_size and mag < 10**6:
+            mag *= 10
+    return halves * mag, quat, mag
 
 
 def _mesh_archetype(model: ObjectModel, color: np.ndarray) -> rr.Mesh3D:
@@ -114,15 +140,18 @@ def log_scene(
     models: Mapping[int, ObjectModel] | None = None,
     images: Mapping[int, np.ndarray] | None = None,
     options: VizOptions | None = None,
-) -> None:
-    """Log one scene (problem + solution) to ``rec``.
+    ground_truth: Sequence[tuple[int, np.ndarray]] | None = None,
+) -> list[str]:
+    """Log one scene (problem + solution) to ``rec``; returns notes on what could not be logged.
 
     models: obj_id -> model for meshes (bounding boxes are logged when a model is missing).
     images: view_id -> (H, W, 3) uint8 RGB; when None and ``options.log_images``, the views'
-    ``image_path`` files are read.
+    ``image_path`` files are read (a missing file is a note). ground_truth: (obj_id, T_world_obj)
+    in the estimate's world frame (``ground_truth_in_estimate_frame``).
     """
     options = options or VizOptions()
     models = models or {}
+    notes: list[str] = []
     root = scene_root(problem.scene_id)
     world = f"{root}/world"
     rec.log(world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -131,7 +160,7 @@ def log_scene(
     for view in problem.views:
         cam = f"{world}/cameras/view_{view.view_id:06d}"
         rec.log(
-            cam,
+            f"{cam}/pinhole",
             rr.Pinhole(
                 image_from_camera=np.asarray(view.K, dtype=np.float64),
                 resolution=[view.width, view.height],
@@ -141,15 +170,15 @@ def log_scene(
             static=True,
         )
         image = None if images is None else images.get(view.view_id)
-        if (
-            image is None
-            and options.log_images
-            and view.image_path is not None
-            and Path(view.image_path).is_file()
-        ):
-            rec.log(f"{cam}/image", rr.EncodedImage(path=view.image_path), static=True)
-        elif image is not None:
-            rec.log(f"{cam}/image", rr.Image(np.asarray(image, dtype=np.uint8)), static=True)
+        if image is not None:
+            rec.log(f"{cam}/pinhole/image", rr.Image(np.asarray(image, dtype=np.uint8)), static=True)
+        elif options.log_images and view.image_path is not None:
+            if Path(view.image_path).is_file():
+                rec.log(f"{cam}/pinhole/image", rr.EncodedImage(path=view.image_path), static=True)
+            else:
+                notes.append(
+                    f"scene {problem.scene_id} view {view.view_id}: image {view.image_path} not found"
+                )
 
     if options.log_samples:
         for det in problem.detections:
@@ -203,12 +232,38 @@ def log_scene(
             static=True,
         )
         if est.covariance is not None:
-            halves, quat = _covariance_ellipsoid(np.asarray(est.covariance)[3:, 3:], options.ellipsoid_sigma)
+            halves, quat, mag = visible_ellipsoid(
+                np.asarray(est.covariance)[3:, 3:], options.ellipsoid_sigma, options.ellipsoid_min_size
+            )
+            level = f"{options.ellipsoid_sigma:g}σ translation" + (f" ×{mag}" if mag > 1 else "")
             rec.log(
                 f"{obj}/covariance",
-                rr.Ellipsoids3D(half_sizes=[halves], quaternions=[rr.Quaternion(xyzw=quat)], colors=[color]),
+                rr.Ellipsoids3D(
+                    half_sizes=[halves],
+                    quaternions=[rr.Quaternion(xyzw=quat)],
+                    colors=[color],
+                    labels=[level],
+                    fill_mode=rr.components.FillMode.Solid,
+                ),
                 static=True,
             )
+
+    for k, (obj_id, T) in enumerate(ground_truth or ()):
+        gt = f"{world}/ground_truth/gt_{k:04d}"
+        _log_transform(rec, gt, T)
+        model = models.get(obj_id)
+        if model is not None:
+            half = 0.5 * np.asarray(model.bbox_size, dtype=np.float64)
+            center = np.asarray(model.bbox_min, dtype=np.float64) + half
+        else:
+            half, center = np.full(3, 0.02), np.zeros(3)
+        rec.log(
+            f"{gt}/box",
+            rr.Boxes3D(
+                centers=[center], half_sizes=[half], colors=[[160, 160, 160]], labels=[f"GT obj {obj_id}"]
+            ),
+            static=True,
+        )
 
     history = list(estimate.history)
     for step in history:
@@ -231,6 +286,7 @@ def log_scene(
         rr.TextDocument(_summary_markdown(estimate), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
+    return notes
 
 
 def _summary_markdown(estimate: SceneEstimate) -> str:
@@ -248,30 +304,102 @@ def _summary_markdown(estimate: SceneEstimate) -> str:
     return "\n".join(lines)
 
 
+def scene_blueprint(scenes: Sequence[tuple[SceneProblem, SceneEstimate]]) -> rrb.Blueprint:
+    """One tab per scene: its 3D view beside a grid of its cameras' image views."""
+    tabs = []
+    for problem, _ in scenes:
+        root = scene_root(problem.scene_id)
+        images = [
+            rrb.Spatial2DView(
+                origin=f"/{root}/world/cameras/view_{v.view_id:06d}/pinhole", name=f"view {v.view_id}"
+            )
+            for v in problem.views
+        ]
+        tabs.append(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin=f"/{root}/world", name=f"scene {problem.scene_id}"),
+                rrb.Grid(*images, name=f"scene {problem.scene_id} images") if images else rrb.Grid(),
+                column_shares=[3, 2],
+                name=f"scene {problem.scene_id}",
+            )
+        )
+    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+
+
+def ground_truth_in_estimate_frame(scene: Scene, estimate: SceneEstimate) -> list[tuple[int, np.ndarray]]:
+    """The dataset's objects, (obj_id, T_world_obj), moved into the estimate's world frame.
+
+    The frames are tied at the first view of the first view group that has a camera pose in the
+    dataset (known cameras: the same frame; unknown: the gauge). Instances are collected over the
+    images with a camera pose and merged when they coincide (within 1 cm), as in a static scene.
+    Empty when the dataset has no camera poses or no ground truth.
+    """
+    cams = {c.view_id: c.T_world_cam for c in estimate.cameras}
+    tie = None
+    for group in estimate.view_groups[:1]:
+        for v in group:
+            rec = scene.images.get(v)
+            if v in cams and rec is not None and rec.camera.T_world_cam is not None:
+                tie = cams[v] @ invert_pose(rec.camera.T_world_cam)
+                break
+    if tie is None:
+        return []
+    out: list[tuple[int, np.ndarray]] = []
+    for im_id in sorted(scene.images):
+        rec = scene.images[im_id]
+        if rec.camera.T_world_cam is None:
+            continue
+        for g in rec.gt:
+            T = tie @ rec.camera.T_world_cam @ g.T_cam_obj
+            if not any(o == g.obj_id and np.linalg.norm(T[:3, 3] - U[:3, 3]) < 0.01 for o, U in out):
+                out.append((int(g.obj_id), T))
+    return out
+
+
 def save_scenes_rrd(
     path: str | Path,
     scenes: Sequence[tuple[SceneProblem, SceneEstimate]],
     *,
     models: Mapping[int, ObjectModel] | None = None,
     options: VizOptions | None = None,
-    recording_id: str = "sceneopt",
+    recording_id: str | None = None,
+    ground_truth: Mapping[int, Sequence[tuple[int, np.ndarray]]] | None = None,
+    notes: list[str] | None = None,
 ) -> Path:
-    """Log every (problem, estimate) pair into one ``.rrd`` file, written atomically."""
+    """Log every (problem, estimate) pair into one ``.rrd`` file with its blueprint, written atomically.
+
+    recording_id: None gives a fresh random id per call (a run never merges into another in an open
+    viewer). ground_truth: scene_id -> (obj_id, T_world_obj) in the estimate's frame. notes: if
+    given, receives what could not be logged (missing image files).
+    """
     options = options or VizOptions()
     path = Path(path)
+    recording_id = recording_id or uuid.uuid4().hex
     with atomic_path(path) as tmp:
         rec = rr.RecordingStream(options.app_id, recording_id=recording_id)
         rec.set_log_time_enabled(False)
-        rec.save(tmp)
+        rec.save(tmp, default_blueprint=scene_blueprint(scenes))
         for problem, estimate in scenes:
-            log_scene(rec, problem, estimate, models=models, options=options)
+            gt = None if ground_truth is None else ground_truth.get(problem.scene_id)
+            got = log_scene(rec, problem, estimate, models=models, options=options, ground_truth=gt)
+            if notes is not None:
+                notes.extend(got)
         rec.flush()
         rec.disconnect()
     return path
 
 
 def rerun_command() -> list[str]:
-    """The command that runs the ``rerun`` viewer shipped with rerun-sdk, in this interpreter."""
+    """The command that runs the ``rerun`` viewer shipped with rerun-sdk: its binary itself when it is
+    there (``python -m rerun_cli`` would start it as a grandchild, which outlives a killed parent)."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
+        if binary.is_file() and os.access(binary, os.X_OK) and sys.platform != "darwin":
+            return [str(binary)]
+    except ImportError:
+        pass
     return [sys.executable, "-m", "rerun_cli"]
 
 
