@@ -39,3 +39,8 @@ def test_demo_script(tmp_path):
 
     gt = json.loads((tmp_path / "gt_scores.json").read_text())
     assert gt["bop19_average_recall"] == 1.0
+    # The single-view baseline it promises is scored, and the output says how to read the counts.
+    assert "== single-view baseline" in stdout and "How to read this" in stdout
+    single = json.loads((tmp_path / "single_view_scores.json").read_text())["bop19_average_recall"]
+    fused = json.loads((tmp_path / "sceneopt_scores.json").read_text())["bop19_average_recall"]
+    assert fused > single
