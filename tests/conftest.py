@@ -17,3 +17,7 @@ def tiny_multiview_dataset(tmp_path_factory) -> Path:
     from tests.synth_fixtures import make_tiny_multiview_dataset
 
     return make_tiny_multiview_dataset(tmp_path_factory.mktemp("tiny_multiview"))
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: renders full-size datasets or runs whole commands (minutes)")
