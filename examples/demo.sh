@@ -16,13 +16,14 @@ DATA="$OUT/dataset"
 echo "== ground truth as results =="
 "$BIN/eprogdr" eval --dataset "$DATA" --split test --results "$OUT/gt_results.csv" --out "$OUT/gt_scores.json" --overwrite
 
-"$BIN/sceneopt" simulate --dataset "$DATA" --split test --preset ambiguous --seed 0 --out "$OUT/distributions.npz"
+"$BIN/sceneopt" simulate --dataset "$DATA" --split test --preset ambiguous --seed 0 --out "$OUT/distributions.npz" \
+    --overwrite
 echo "== single-view baseline (each detection's mode alone) =="
 "$BIN/python" examples/single_view_results.py "$OUT/distributions.npz" "$OUT/single_view_results.csv"
 "$BIN/eprogdr" eval --dataset "$DATA" --split test --results "$OUT/single_view_results.csv" \
     --out "$OUT/single_view_scores.json" --overwrite
 "$BIN/sceneopt" optimize --dataset "$DATA" --split test --distributions "$OUT/distributions.npz" \
-    --cameras known --method max-sum --out "$OUT/sceneopt"
+    --cameras known --method max-sum --out "$OUT/sceneopt" --overwrite
 echo "== multi-view fusion (sceneopt max-sum) =="
 "$BIN/eprogdr" eval --dataset "$DATA" --split test --results "$OUT/sceneopt/results.csv" \
     --out "$OUT/sceneopt_scores.json" --overwrite

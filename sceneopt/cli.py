@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from eprogdr.errors import InputError
+from eprogdr.output_paths import check_output
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -42,6 +43,11 @@ def _fail(exc: InputError) -> None:
     # markup=False: a path like "runs/[2024]" must print as it is, not as rich markup.
     _err.print(f"error: {exc}", style="bold red", markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(code=2)
+
+
+def _write_error(exc: OSError, out: Path) -> InputError:
+    where = exc.filename if exc.filename is not None else out
+    return InputError(f"cannot write the output ({exc.strerror or exc})", path=where)
 
 
 def _open_dataset(path: Path):
@@ -72,8 +78,11 @@ def optimize(
         help="Support policy: keep objects seen in at least this many views (fewer if the view group "
         "has fewer views); 1 keeps every object.",
     ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the outputs (or unfinished scenes) of another run in --out."
+    ),
 ) -> None:
-    """Fuse the distributions of every scene into a scene estimate."""
+    """Fuse the distributions of every scene into a scene estimate (resumes an interrupted run)."""
     try:
         _optimize(
             dataset,
@@ -87,9 +96,12 @@ def optimize(
             camera_prior_m,
             rrd,
             min_views,
+            overwrite,
         )
     except InputError as exc:
         _fail(exc)
+    except OSError as exc:  # a full disk, a folder that went away: one line, not a traceback
+        _fail(_write_error(exc, out))
 
 
 def _optimize(
@@ -104,14 +116,17 @@ def _optimize(
     prior_m: float | None,
     rrd: bool,
     min_views: int = 2,
+    overwrite: bool = False,
 ) -> None:
     from eprogdr.bop.results import write_results_csv
     from eprogdr.distribution import load_distributions
     from sceneopt.outputs.export import save_scene_json, scene_to_pose_estimates
     from sceneopt.outputs.report import print_summary
+    from sceneopt.outputs.run_folder import RunFolder, run_fingerprint
     from sceneopt.pipeline import (
         CAMERA_MODES,
         PipelineOptions,
+        SolvedScene,
         SupportPolicy,
         build_problems,
         optimize_scenes,
@@ -129,6 +144,26 @@ def _optimize(
         raise InputError("camera priors from the dataset need --cameras known", field="--camera-prior-deg")
     if min_views < 1:
         raise InputError(f"expected an integer >= 1, got {min_views}", field="--min-views")
+    # The output is checked before any work: never an input, never in the dataset's ground truth.
+    check_output(
+        out,
+        kind="folder",
+        inputs={"--distributions": dist_path, "--dataset": dataset_dir},
+        dataset=dataset_dir,
+        existing_folder_ok=True,
+    )
+    if not dist_path.is_file():
+        raise InputError("distribution file not found", path=dist_path)
+    settings = {
+        "dataset": str(dataset_dir.resolve()),
+        "split": split,
+        "cameras": cameras,
+        "method": method,
+        "scene_ids": scene_ids,
+        "camera_prior": [prior_deg, prior_m],
+        "min_views": min_views,
+    }
+    run = RunFolder(out, run_fingerprint(dist_path, settings), overwrite=overwrite)
     options = PipelineOptions(
         camera_prior_sigma_rot=None if prior_deg is None else math.radians(prior_deg),
         camera_prior_sigma_trans=prior_m,
@@ -169,10 +204,32 @@ def _optimize(
             progress=lambda _r: progress.advance(build),
         )
         task = progress.add_task(f"{method} ({cameras} cameras)", total=len(problems))
-        solved = optimize_scenes(
-            problems, reports, method=method, options=options, progress=lambda _s: progress.advance(task)
+        # Scenes solved by an earlier start of this run are kept; each new one is saved at once.
+        done = {p.scene_id: run.finished(p.scene_id) for p in problems}
+        todo = [(p, r) for p, r in zip(problems, reports, strict=True) if done[p.scene_id] is None]
+        progress.advance(task, len(problems) - len(todo))
+
+        def on_solved(s) -> None:
+            run.save_scene(s.estimate, s.seconds)
+            progress.advance(task)
+
+        fresh = optimize_scenes(
+            [p for p, _ in todo], [r for _, r in todo], method=method, options=options, progress=on_solved
         )
+        by_id = {s.problem.scene_id: s for s in fresh}
+        solved = [
+            by_id[p.scene_id]
+            if p.scene_id in by_id
+            else SolvedScene(
+                p,
+                done[p.scene_id][0],
+                r,
+                done[p.scene_id][1],
+            )
+            for p, r in zip(problems, reports, strict=True)
+        ]
     out.mkdir(parents=True, exist_ok=True)
+    run.begin_outputs()
     save_scene_json(out / "scene.json", [s.estimate for s in solved])
     rows = []
     for s in solved:
@@ -195,6 +252,7 @@ def _optimize(
             ground_truth=gt,
             notes=viz_notes,
         )
+    run.finish(["scene.json", "results.csv"] + (["scene.rrd"] if rrd else []))
     print_summary(_out, solved, out, rrd, viz_notes)
 
 
@@ -209,9 +267,12 @@ def simulate(
     ),
     seed: int = typer.Option(0, "--seed"),
     scene_ids: str | None = typer.Option(None, "--scene-ids", help="Only these scenes, e.g. 1,2."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
 ) -> None:
     """Write simulated pose distributions for every image of a split."""
     try:
+        # Before any work: never an input, never in the dataset's ground truth, never a folder.
+        check_output(out, inputs={"--config": config}, dataset=dataset, overwrite=overwrite)
         from eprogdr.distribution import save_distributions
         from eprogdr.simulate import Simulator, SimulatorConfig
         from sceneopt.pipeline import distributions_from_source
@@ -231,6 +292,8 @@ def simulate(
         save_distributions(out, dets)
     except InputError as exc:
         _fail(exc)
+    except OSError as exc:  # a full disk: one line, and the atomic writer left no temporary file
+        _fail(_write_error(exc, out))
     _out.print(f"wrote {len(dets)} distributions to {out}", highlight=False)
 
 

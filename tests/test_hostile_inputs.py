@@ -582,10 +582,12 @@ def full_disk(monkeypatch):
     """Every file write through eprogdr.atomic_io fails half-way with ENOSPC (after ``allow`` writes)."""
     import errno
 
-    state = {"allow": 0}
+    state = {"allow": 0, "only": None}
     real = Path.write_bytes
 
     def write_bytes(self, data):
+        if state["only"] is not None and not self.name.endswith(state["only"]):
+            return real(self, data)
         if state["allow"] > 0:
             state["allow"] -= 1
             return real(self, data)
@@ -629,3 +631,234 @@ def test_full_disk_synth(tmp_path, full_disk):
     assert res.exit_code == 2 and "No space left on device" in _flat(res.output)
     assert len(res.output.strip().splitlines()) == 1
     assert _leftovers(out) == []
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_sceneopt_view_web_server_dies_when_the_parent_is_terminated(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import rerun as rr
+
+    rrd = tmp_path / "s.rrd"
+    rec = rr.RecordingStream("t", recording_id="t")
+    memory = rec.memory_recording()
+    rec.log("p", rr.Points3D([[0.0, 0.0, 0.0]]))
+    rec.flush()
+    rrd.write_bytes(memory.drain_as_bytes())
+    web, grpc = _free_port(), _free_port()
+    cmd = [
+        sys.executable,
+        "-m",
+        "sceneopt.cli",
+        "view",
+        str(rrd),
+        "--web",
+        "--port",
+        str(web),
+        "--grpc-port",
+        str(grpc),
+    ]
+    parent = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert "serving the web viewer" in parent.stdout.readline()
+        servers = _children(parent.pid)
+        assert servers, "no viewer process"
+        parent.send_signal(signal.SIGTERM)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_alive(p) for p in servers):
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in servers), "the rerun server outlived its parent"
+    finally:
+        for pid in [parent.pid, *_children(parent.pid)]:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        parent.wait(timeout=10)
+
+
+# ---------------------------------------------------------------------------------------------
+# sceneopt simulate / optimize: --out checked before the work; optimize writes one unit, resumes
+
+
+def _sceneopt(args):
+    from sceneopt.cli import app
+
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def simulated(tiny_multiview_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "d.npz"
+    res = _sceneopt(["simulate", "--dataset", tiny_multiview_dataset, "--preset", "exact", "--out", out])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.mark.parametrize(
+    ("where", "text"),
+    [
+        ("ground truth", "lies inside the dataset's ground truth"),
+        ("folder", "is a folder; expected the path of a file"),
+        ("existing", "exists; pass --overwrite"),
+        ("config", "is also the input --config"),
+    ],
+)
+def test_simulate_out_checked_before_the_work(tiny_multiview_dataset, tmp_path, where, text):
+    ds = _copy(tiny_multiview_dataset, tmp_path)
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text("{}\n")
+    out = {
+        "ground truth": ds / "test" / "000000" / "scene_gt.json",
+        "folder": tmp_path,
+        "existing": cfg,
+        "config": cfg,
+    }[where]
+    before = out.read_bytes() if out.is_file() else None
+    extra = ["--config", cfg] if where == "config" else []
+    res = _sceneopt(
+        ["simulate", "--dataset", ds, "--out", out, *extra, *(["--overwrite"] if where != "existing" else [])]
+    )
+    assert res.exit_code == 2 and text in _flat(res.output), res.output
+    assert before is None or out.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("where", "text"),
+    [
+        ("file", "exists and is not a folder"),
+        ("dataset", "is also the input --dataset"),
+        ("split", "lies inside the dataset's ground truth"),
+        ("holds distributions", "the input --distributions"),
+    ],
+)
+def test_optimize_out_checked_before_solving(
+    tiny_multiview_dataset, simulated, tmp_path, monkeypatch, where, text
+):
+    import sceneopt.graph.solver as solver
+
+    monkeypatch.setattr(solver, "solve_scene", lambda *a, **k: pytest.fail("solved before checking --out"))
+    dist = simulated
+    if where == "holds distributions":
+        (tmp_path / "o").mkdir()
+        dist = tmp_path / "o" / "d.npz"
+        shutil.copy(simulated, dist)
+    (tmp_path / "a_file").write_text("mine\n")
+    out = {
+        "file": tmp_path / "a_file",
+        "dataset": tiny_multiview_dataset,
+        "split": tiny_multiview_dataset / "test" / "fused",
+        "holds distributions": tmp_path / "o",
+    }[where]
+    res = _sceneopt(["optimize", "--dataset", tiny_multiview_dataset, "--distributions", dist, "--out", out])
+    assert res.exit_code == 2 and text in _flat(res.output), res.output
+
+
+def test_optimize_interrupted_resumes_finished_scenes_and_writes_one_unit(
+    tiny_multiview_dataset, simulated, tmp_path, monkeypatch
+):
+    import sceneopt.graph.solver as solver
+
+    real = solver.solve_scene
+    calls = []
+
+    def interrupted(problem, *a, **k):
+        if len({c for c in calls}) == 1 and problem.scene_id not in calls:
+            raise KeyboardInterrupt
+        calls.append(problem.scene_id)
+        return real(problem, *a, **k)
+
+    out = tmp_path / "fused"
+    args = [
+        "optimize",
+        "--dataset",
+        tiny_multiview_dataset,
+        "--distributions",
+        simulated,
+        "--out",
+        out,
+        "--no-rrd",
+    ]
+    monkeypatch.setattr(solver, "solve_scene", interrupted)
+    res = _sceneopt(args)
+    assert res.exit_code != 0
+    assert not (out / "sceneopt_run.json").exists() and not (out / "scene.json").exists()
+    first = set(calls)
+    assert len(first) == 1
+    calls.clear()
+    monkeypatch.setattr(
+        solver,
+        "solve_scene",
+        lambda problem, *a, **k: calls.append(problem.scene_id) or real(problem, *a, **k),
+    )
+    res = _sceneopt(args)
+    assert res.exit_code == 0, res.output
+    assert set(calls) and not set(calls) & first, "a finished scene was solved again"
+    manifest = json.loads((out / "sceneopt_run.json").read_text())
+    assert sorted(manifest["files"]) == ["results.csv", "scene.json"]
+    assert not (out / ".sceneopt-run").exists()
+    from sceneopt.outputs.export import load_scene_json
+
+    assert sorted(e.scene_id for e in load_scene_json(out / "scene.json")) == [0, 1]
+    # another run into the same folder needs --overwrite
+    res = _sceneopt([*args, "--method", "max"])
+    assert res.exit_code == 2 and "holds the outputs of another run" in _flat(res.output)
+
+
+def test_optimize_full_disk_on_scene_rrd_is_one_line(tiny_multiview_dataset, simulated, tmp_path, full_disk):
+    full_disk["only"] = ".rrd"
+    out = tmp_path / "fused"
+    res = _sceneopt(
+        [
+            "optimize",
+            "--dataset",
+            tiny_multiview_dataset,
+            "--distributions",
+            simulated,
+            "--out",
+            out,
+            "--scene-ids",
+            "0",
+        ]
+    )
+    assert res.exit_code == 2, res.output
+    assert f"error: {out / 'scene.rrd'}: cannot write the output (No space left on device)" in _flat(
+        res.output
+    )
+    assert _leftovers(out) == [] and not (out / "sceneopt_run.json").exists()
+
+
+def test_simulate_full_disk_is_one_line(tiny_multiview_dataset, tmp_path, full_disk):
+    import numpy  # noqa: F401  (np.savez writes through a file object, not Path.write_bytes)
+
+    out = tmp_path / "d.npz"
+    import eprogdr.distribution as dist_module
+
+    def no_space(*a, **k):
+        import errno
+
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    full_disk["only"] = ".never"
+    orig = dist_module.np.savez_compressed
+    dist_module.np.savez_compressed = no_space
+    try:
+        res = _sceneopt(["simulate", "--dataset", tiny_multiview_dataset, "--preset", "exact", "--out", out])
+    finally:
+        dist_module.np.savez_compressed = orig
+    assert res.exit_code == 2 and f"error: {out}: cannot write the output (No space left on device)" in _flat(
+        res.output
+    )
+    assert list(tmp_path.iterdir()) == []

@@ -15,13 +15,10 @@ complete scenes of the same fingerprint, deletes half-written ``.partial`` folde
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import re
 import shutil
-import signal
-import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -47,6 +44,7 @@ from eprogdr.bop.models import (
 from eprogdr.bop.records import GTInstance, ObjectModel, TestTarget
 from eprogdr.bop.scene_files import read_scene_gt
 from eprogdr.errors import InputError
+from eprogdr.processes import die_with_parent
 from eprogdr.synth.cameras import intrinsics
 from eprogdr.synth.config import SynthConfig
 from eprogdr.synth.object_set import build_catalog, load_object_set, models_digest
@@ -138,22 +136,6 @@ def _generate_one(
 
 # Each worker process receives the shared context once (pickled), not once per scene.
 _WORKER: dict[str, SceneContext] = {}
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """Have the kernel kill this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), however the
-    parent ends (SIGTERM, SIGKILL, a crash); exit now if the parent is already gone. No-op elsewhere."""
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:
-        os._exit(1)
-
-
-_PR_SET_PDEATHSIG = 1
 
 
 def _worker_init(ctx: SceneContext, parent_pid: int | None = None) -> None:

@@ -25,6 +25,7 @@ does not merge into the first. The solver history goes on the ``solver_step`` se
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -39,9 +40,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from eprogdr.atomic_io import atomic_path
+from eprogdr.atomic_io import atomic_write_bytes
 from eprogdr.bop.records import ObjectModel, Scene
 from eprogdr.geometry import invert_pose
+from eprogdr.processes import dies_with_parent
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate
 
@@ -375,17 +377,21 @@ def save_scenes_rrd(
     options = options or VizOptions()
     path = Path(path)
     recording_id = recording_id or uuid.uuid4().hex
-    with atomic_path(path) as tmp:
-        rec = rr.RecordingStream(options.app_id, recording_id=recording_id)
-        rec.set_log_time_enabled(False)
-        rec.save(tmp, default_blueprint=scene_blueprint(scenes))
-        for problem, estimate in scenes:
-            gt = None if ground_truth is None else ground_truth.get(problem.scene_id)
-            got = log_scene(rec, problem, estimate, models=models, options=options, ground_truth=gt)
-            if notes is not None:
-                notes.extend(got)
-        rec.flush()
-        rec.disconnect()
+    # Built in memory and written by this process: rerun's own file sink can hang (ignoring SIGINT)
+    # when the disk fills up; here a full disk is a plain OSError naming ``path``.
+    rec = rr.RecordingStream(options.app_id, recording_id=recording_id)
+    rec.set_log_time_enabled(False)
+    memory = rec.memory_recording()
+    rec.send_blueprint(scene_blueprint(scenes), make_active=False, make_default=True)
+    for problem, estimate in scenes:
+        gt = None if ground_truth is None else ground_truth.get(problem.scene_id)
+        got = log_scene(rec, problem, estimate, models=models, options=options, ground_truth=gt)
+        if notes is not None:
+            notes.extend(got)
+    rec.flush()
+    data = memory.drain_as_bytes()
+    rec.disconnect()
+    atomic_write_bytes(path, data)
     return path
 
 
@@ -434,7 +440,18 @@ def _run_viewer(cmd: list[str], ready: Callable[[], bool] | None, on_ready: Call
     so the status alone does not tell. ``ready`` is polled until true (the web server answering),
     then ``on_ready`` runs once.
     """
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, errors="replace")
+    # The viewer (and its web server) dies with this process, even one stopped by SIGTERM or SIGKILL.
+    proc = subprocess.Popen(
+        cmd, stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=dies_with_parent()
+    )
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def on_sigterm(signum, frame) -> None:  # and SIGTERM ends it cleanly where PDEATHSIG does not exist
+        proc.terminate()
+        raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_sigterm)
     errors: list[str] = []
 
     def relay() -> None:
@@ -457,6 +474,9 @@ def _run_viewer(cmd: list[str], ready: Callable[[], bool] | None, on_ready: Call
         proc.terminate()
         proc.wait()
         return 0
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)
     thread.join(timeout=2)
     if errors:
         raise ViewerError(f"the rerun viewer failed: {errors[-1]}")

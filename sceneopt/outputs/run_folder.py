@@ -1,0 +1,128 @@
+"""The output folder of ``sceneopt optimize``: written as one unit, finished scenes resumed.
+
+- Each solved scene is saved at once under ``<out>/.sceneopt-run/`` (its estimate as a one-scene
+  ``scene.json`` and its timing), with the run's fingerprint (the inputs and options). A run that
+  stops (Ctrl-C, a crash, a full disk) and is started again with the same inputs and options
+  solves only the scenes not saved yet.
+- The outputs (``scene.json``, ``results.csv``, ``scene.rrd``) are written after the last scene;
+  the previous run's manifest ``sceneopt_run.json`` is removed before the first of them and the
+  new one is written after the last, so a folder whose manifest is missing or lists other files
+  is an unfinished run: its outputs are never read as one run's.
+- A folder holding another run's outputs or unfinished scenes is refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from eprogdr.atomic_io import atomic_write_text
+from eprogdr.errors import InputError
+
+MANIFEST = "sceneopt_run.json"
+STATE_DIR = ".sceneopt-run"
+OUTPUTS = ("scene.json", "results.csv", "scene.rrd")
+
+
+def run_fingerprint(distributions: Path, settings: Mapping[str, Any]) -> str:
+    """Hash of what a run's estimates depend on: the distribution file's bytes and the settings."""
+    h = hashlib.sha256()
+    with open(distributions, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+
+
+class RunFolder:
+    """``<out>`` of one ``sceneopt optimize`` run (see the module docstring)."""
+
+    def __init__(self, out: Path, fingerprint: str, *, overwrite: bool = False):
+        self.out = Path(out)
+        self.fingerprint = fingerprint
+        self.state = self.out / STATE_DIR
+        manifest = _read_json(self.out / MANIFEST)
+        state = _read_json(self.state / "run.json")
+        same_done = isinstance(manifest, dict) and manifest.get("fingerprint") == fingerprint
+        same_state = isinstance(state, dict) and state.get("fingerprint") == fingerprint
+        others = [n for n in OUTPUTS if (self.out / n).exists()]
+        if self.state.exists() and not same_state:
+            if not overwrite:
+                raise InputError(
+                    "holds an unfinished run of other inputs or options (.sceneopt-run); run it again with "
+                    "the same ones to resume it, pass --overwrite to replace it, or choose another folder",
+                    path=self.out,
+                    field="--out",
+                )
+            shutil.rmtree(self.state)
+        if others and not (same_done or same_state) and not overwrite:
+            raise InputError(
+                f"holds the outputs of another run ({', '.join(others)}); pass --overwrite to replace "
+                "them, or choose another folder",
+                path=self.out,
+                field="--out",
+            )
+        self.state.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.state / "run.json", json.dumps({"fingerprint": fingerprint}) + "\n")
+
+    def _scene_path(self, scene_id: int) -> Path:
+        return self.state / f"scene_{int(scene_id):06d}.json"
+
+    def finished(self, scene_id: int) -> tuple[Any, float] | None:
+        """(estimate, seconds) of a scene solved by an earlier start of this run, or None."""
+        from sceneopt.outputs.export import load_scene_json
+
+        path = self._scene_path(scene_id)
+        meta = _read_json(path.with_suffix(".meta.json"))
+        if not path.is_file() or not isinstance(meta, dict):
+            return None
+        try:
+            (estimate,) = load_scene_json(path)
+        except (InputError, ValueError):
+            return None  # half a file from a crash: solve it again
+        return estimate, float(meta.get("seconds", 0.0))
+
+    def save_scene(self, estimate: Any, seconds: float) -> None:
+        """Keep one solved scene (the meta first: the estimate file marks the scene finished)."""
+        from sceneopt.outputs.export import save_scene_json
+
+        path = self._scene_path(estimate.scene_id)
+        atomic_write_text(path.with_suffix(".meta.json"), json.dumps({"seconds": seconds}) + "\n")
+        save_scene_json(path, [estimate])
+
+    def begin_outputs(self) -> None:
+        """Before the first output is written: the folder stops claiming to hold a finished run."""
+        (self.out / MANIFEST).unlink(missing_ok=True)
+
+    def finish(self, files: Iterable[str]) -> None:
+        """After the last output: remove older outputs this run did not write, write the manifest,
+        drop the per-scene state."""
+        files = list(files)
+        for name in OUTPUTS:
+            if name not in files:
+                (self.out / name).unlink(missing_ok=True)
+        manifest = {
+            "fingerprint": self.fingerprint,
+            "files": {name: _sha256(self.out / name) for name in files},
+        }
+        atomic_write_text(self.out / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        shutil.rmtree(self.state, ignore_errors=True)
