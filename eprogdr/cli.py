@@ -1,9 +1,10 @@
-"""The ``eprogdr`` command line: ``eprogdr synth``, ``eprogdr eval``, ``eprogdr gt-results``."""
+"""The ``eprogdr`` command line: ``synth``, ``eval``, ``gt-results``, ``train``, ``predict``."""
 
 from __future__ import annotations
 
 import typer
 
+from eprogdr.estimator.cli import predict_command
 from eprogdr.metrics.cli import eval_command, gt_results_command
 from eprogdr.synth.cli import synth_command
 from eprogdr.train.cli import train_command
@@ -15,6 +16,7 @@ app.command("synth")(synth_command)
 app.command("eval")(eval_command)
 app.command("gt-results")(gt_results_command)
 app.command("train")(train_command)
+app.command("predict")(predict_command)
 
 if __name__ == "__main__":
     app()

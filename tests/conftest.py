@@ -19,5 +19,21 @@ def tiny_multiview_dataset(tmp_path_factory) -> Path:
     return make_tiny_multiview_dataset(tmp_path_factory.mktemp("tiny_multiview"))
 
 
+@pytest.fixture(scope="session")
+def tiny_train_dataset(tmp_path_factory) -> Path:
+    """A tiny train_pbr dataset (3 scenes x 3 images, 160x120) of the tiny multi-view dataset's objects."""
+    from tests.network_fixtures import make_tiny_train_dataset
+
+    return make_tiny_train_dataset(tmp_path_factory.mktemp("tiny_train"))
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoints(tiny_train_dataset, tmp_path_factory) -> dict[str, Path]:
+    """Phase-1 and phase-2 checkpoints of ``configs/tiny.yaml`` trained for a few steps."""
+    from tests.network_fixtures import train_tiny
+
+    return train_tiny(tiny_train_dataset, tmp_path_factory.mktemp("tiny_runs"))
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: renders full-size datasets or runs whole commands (minutes)")

@@ -32,7 +32,7 @@ class CropBox:
     box_wh: tuple[float, float]
 
 
-def test_crop(bbox_xywh: np.ndarray, image_wh: tuple[int, int], pad: float = 1.5) -> CropBox:
+def inference_crop(bbox_xywh: np.ndarray, image_wh: tuple[int, int], pad: float = 1.5) -> CropBox:
     """The inference crop of a detection box: centred on it, side pad · max(w, h), at most max(W, H)."""
     x, y, w, h = (float(v) for v in bbox_xywh)
     s = min(max(w, h) * pad, float(max(image_wh)))

@@ -32,37 +32,12 @@ from torch.utils.data import Dataset
 from eprogdr.bop.dataset import BopDataset, load_mask, load_rgb
 from eprogdr.bop.records import ObjectModel
 from eprogdr.data.augment import augment, color_augmentation
-from eprogdr.data.crop import CropBox, crop_image, crop_intrinsics, dzi_crop, grid_points, test_crop
+from eprogdr.data.config import RoiDataConfig
+from eprogdr.data.crop import CropBox, crop_image, crop_intrinsics, dzi_crop, grid_points, inference_crop
 from eprogdr.data.object_geometry import ObjectGeometry
 from eprogdr.errors import InputError
 from eprogdr.net.pose_decoding import closest_symmetric, ray_rotation, translation_to_site
 from eprogdr.render import RenderInstance, render_scene
-
-
-@dataclass(frozen=True)
-class RoiDataConfig:
-    """Crops and augmentation (GDRNPP's defaults). The resolutions are the network's (``NetworkConfig``).
-
-    pad: crop side = pad · max(w, h). dzi_shift, dzi_scale: uniform DZI ranges (training).
-    min_visib_fract, min_px_visib: instance filters. color_aug_prob: chance of the colour chain.
-    """
-
-    pad: float = 1.5
-    dzi_shift: float = 0.25
-    dzi_scale: float = 0.25
-    min_visib_fract: float = 0.3
-    min_px_visib: int = 64
-    color_aug_prob: float = 0.8
-
-    def __post_init__(self) -> None:
-        v = self.min_px_visib
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise InputError(f"expected an integer >= 0, got {v!r}", field="min_px_visib")
-        for name in ("dzi_shift", "dzi_scale", "min_visib_fract", "color_aug_prob"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise InputError(f"expected a number in [0, 1], got {getattr(self, name)!r}", field=name)
-        if not self.pad >= 1.0:
-            raise InputError(f"expected a padding factor >= 1, got {self.pad!r}", field="pad")
 
 
 @dataclass(frozen=True)
@@ -73,7 +48,7 @@ class RoiItem:
     obj_id: int
 
 
-def _clip_box(bbox: Sequence[float], W: int, H: int) -> np.ndarray:
+def clip_box(bbox: Sequence[float], W: int, H: int) -> np.ndarray:
     """GDRNPP's AMODAL_CLIP box: the amodal box clipped to the image, as (x, y, w, h)."""
     x, y, w, h = (float(v) for v in bbox)
     x0, y0 = max(x, 0.0), max(y, 0.0)
@@ -175,11 +150,11 @@ class RoiDataset(Dataset):
         rgb = load_rgb(rec)
         H, W = rgb.shape[:2]
         K = np.asarray(rec.camera.K, np.float64)
-        box = _clip_box(gt.info.bbox_obj, W, H)
+        box = clip_box(gt.info.bbox_obj, W, H)
         if self.train:
             crop = dzi_crop(box, (W, H), rng, pad=c.pad, shift=c.dzi_shift, scale=c.dzi_scale)
         else:
-            crop = test_crop(box, (W, H), pad=c.pad)
+            crop = inference_crop(box, (W, H), pad=c.pad)
         out = crop_inputs(rgb, K, crop, self.input_res, self.output_res)
         img = torch.from_numpy(out.pop("roi_img")).permute(2, 0, 1).contiguous()
         if self.train and rng.random() < c.color_aug_prob:

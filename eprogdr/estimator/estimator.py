@@ -26,7 +26,7 @@ import torch
 from eprogdr.bop.dataset import load_depth, load_rgb
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ImageRecord, ObjectModel
-from eprogdr.data.crop import check_box_in_image, test_crop
+from eprogdr.data.crop import check_box_in_image, inference_crop
 from eprogdr.data.roi_dataset import crop_inputs
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
@@ -209,7 +209,7 @@ class Estimator:
                     field="detections",
                 )
             check_box_in_image(np.asarray(d.bbox), (W, H), field=f"detections[{i}].bbox")
-            crop = test_crop(np.asarray(d.bbox), (W, H), self.pad)
+            crop = inference_crop(np.asarray(d.bbox), (W, H), self.pad)
             crops.append(crop)
             items.append(
                 crop_inputs(image, K, crop, self.model.config.input_res, self.model.config.output_res)

@@ -8,6 +8,7 @@ unpickler reads it; anything else in a file (a pickled object) is refused with a
 from __future__ import annotations
 
 import pickle
+import re
 from pathlib import Path
 from typing import Any
 
@@ -34,13 +35,13 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(e))
+        if found is None:
+            raise InputError("not a readable torch checkpoint (corrupt pickle data)", path=path) from None
         raise InputError(
-            f"refused: the file holds pickled Python objects, not only tensors and plain data "
-            f"(weights-only load: {first})",
-            path=path,
-        ) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as e:
+            f"refused: the file holds a pickled Python object ({found.group(1)}); checkpoints are loaded "
+            "weights-only and may hold only tensors and plain data", path=path) from None
+    except Exception as e:  # noqa: BLE001 - torch reports a truncated/corrupt file as any of several types
         raise InputError(f"not a readable torch checkpoint ({type(e).__name__}: {e})", path=path) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputError(f"not an eprogdr checkpoint (expected a mapping with format {FORMAT!r})", path=path)

@@ -13,7 +13,6 @@ from rich.table import Table
 
 from eprogdr.errors import InputError
 from eprogdr.train.config import TrainConfig, load_config
-from eprogdr.train.trainer import train
 
 _SHOWN = (
     "loss",
@@ -54,6 +53,8 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
 ) -> None:
     """Train EPRO-GDR on a BOP training split (single process, or under torchrun)."""
+    from eprogdr.train.trainer import train  # torch and timm: only when the command runs
+
     main = int(os.environ.get("RANK", "0")) == 0
     console = Console()
     try:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from eprogdr.data.roi_dataset import RoiDataConfig
+from eprogdr.data.config import RoiDataConfig
 from eprogdr.errors import InputError
 from eprogdr.net.config import NetworkConfig
 from eprogdr.text_files import load_mapping

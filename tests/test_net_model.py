@@ -1,0 +1,84 @@
+"""The network: shapes of every output, the w2D normalisation and its EPro-PnP v2 initialisation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from eprogdr.errors import InputError
+from eprogdr.net.config import NetworkConfig
+from eprogdr.net.model import EProGDR
+
+CFG = NetworkConfig(backbone="resnet18", input_res=64, output_res=16, head_channels=32, pnp_channels=32)
+
+
+def _inputs(b: int, R: int = 16, I: int = 64) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return dict(
+        roi_img=torch.rand(b, 3, I, I, generator=g),
+        class_index=torch.tensor([0, 1, 2][:b]),
+        coord2d=torch.rand(b, 2, R, R, generator=g),
+        x2d=torch.rand(b, R * R, 2, generator=g) * 100,
+        center=torch.full((b, 2), 80.0),
+        box_wh=torch.full((b, 2), 30.0),
+        zoom=torch.full((b,), R / 45.0),
+        scale=torch.full((b,), 45.0),
+        K=torch.tensor([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]]).expand(b, 3, 3),
+    )
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return EProGDR(
+        CFG,
+        np.array([[-0.05] * 3, [-0.1, -0.02, -0.03], [0.0] * 3]),
+        np.array([[0.1] * 3, [0.2, 0.04, 0.06], [0.05] * 3]),
+    ).eval()
+
+
+def test_shapes_through_the_network(net):
+    out = net(**_inputs(3))
+    N = 16 * 16
+    assert out.head.mask_visib.shape == out.head.mask_amodal.shape == (3, 16, 16)
+    assert out.head.xyz.shape == (3, 3, 16, 16) and out.head.region.shape == (3, 65, 16, 16)
+    assert out.head.w2d_logits.shape == (3, 2, 16, 16) and out.head.scale.shape == (3, 2)
+    assert out.x3d.shape == (3, N, 3) and out.x2d.shape == (3, N, 2) and out.w2d.shape == (3, N, 2)
+    assert out.rot6d.shape == (3, 6) and out.site.shape == (3, 3) and out.t.shape == (3, 3)
+    assert torch.allclose(out.R @ out.R.transpose(1, 2), torch.eye(3).expand(3, 3, 3), atol=1e-5)
+
+
+def test_x3d_is_denormalised_with_each_rois_own_object(net):
+    out = net(**_inputs(3))
+    for i in range(3):
+        lo, size = net.bbox_min[i], net.bbox_size[i]
+        assert torch.allclose(out.x3d[i], out.head.xyz[i].flatten(1).T * size + lo, atol=1e-6)
+
+
+def test_w2d_are_a_spatial_softmax_times_scale_per_output_pixel(net):
+    inp = _inputs(2)
+    out = net(**inp)
+    # Σ_N w = scale / (s / R) per channel
+    expected = out.head.scale / (inp["scale"][:, None] / 16)
+    assert torch.allclose(out.w2d.sum(1), expected, rtol=1e-5)
+    # EPro-PnP v2 init: zero w2D logits (uniform weights) and scale e^3
+    assert torch.allclose(out.head.w2d_logits, torch.zeros_like(out.head.w2d_logits))
+    assert torch.allclose(out.head.scale, torch.full_like(out.head.scale, math.exp(3.0)))
+
+
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"input_res": 100}, "input_res"),
+        ({"output_res": 32}, "output_res"),
+        ({"head_channels": 40}, "head_channels"),
+        ({"backbone": ""}, "backbone"),
+    ],
+)
+def test_bad_network_configs_are_refused(changes, field):
+    base = dict(backbone="resnet18", input_res=64, output_res=16, head_channels=32, pnp_channels=32)
+    with pytest.raises(InputError, match=field):
+        NetworkConfig(**{**base, **changes})

@@ -1,0 +1,218 @@
+"""Training: both phases learn on a fixed batch, runs resume exactly, checkpoints are weights-only,
+the batch stream shards like one process, and torchrun runs 2 CPU processes."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from torch.utils.data import default_collate
+
+from eprogdr.bop.dataset import BopDataset
+from eprogdr.data.object_geometry import object_geometries
+from eprogdr.data.roi_dataset import RoiDataset
+from eprogdr.errors import InputError
+from eprogdr.net.model import EProGDR
+from eprogdr.pnp.layer import EProPnP
+from eprogdr.pnp.pose_vector import matrix_to_yvec
+from eprogdr.train.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, load_config
+from eprogdr.train.losses import total_loss
+from eprogdr.train.sampler import GlobalBatchSampler
+from eprogdr.train.schedule import lr_factor
+from eprogdr.train.trainer import NET_INPUTS, crop_bounds, object_tensors, set_trainable, train
+from tests.network_fixtures import TINY_CONFIG
+
+
+@pytest.fixture(scope="module")
+def fixed_batch(tiny_train_dataset):
+    cfg = load_config(TINY_CONFIG)
+    ds = BopDataset(tiny_train_dataset)
+    models = ds.models()
+    obj_ids = tuple(sorted(models))
+    geoms = object_geometries(models, num_model_points=100)
+    rois = RoiDataset(
+        ds,
+        "train_pbr",
+        obj_ids,
+        models,
+        geoms,
+        cfg.data,
+        cfg.network.input_res,
+        cfg.network.output_res,
+        train=False,
+    )
+    batch = default_collate([rois[i] for i in range(4)])
+    return cfg, geoms, obj_ids, batch
+
+
+def _overfit(fixed_batch, phase: int, steps: int = 12) -> list[float]:
+    cfg, geoms, obj_ids, batch = fixed_batch
+    torch.manual_seed(0)
+    model = EProGDR(
+        cfg.network,
+        np.stack([geoms[o].bbox_min for o in obj_ids]),
+        np.stack([geoms[o].bbox_size for o in obj_ids]),
+    )
+    set_trainable(model, phase)
+    objects = object_tensors(geoms, obj_ids, torch.device("cpu"))
+    epro = EProPnP()
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=2e-3)
+    gen = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(steps):
+        out = model(**{k: batch[k] for k in NET_INPUTS})
+        pnp = None
+        if phase == 2:
+            pnp = epro(
+                out.x3d,
+                out.x2d,
+                out.w2d,
+                batch["K"],
+                matrix_to_yvec(batch["T_cam_obj"]),
+                scale=out.head.scale,
+                bounds=crop_bounds(batch),
+                generator=gen,
+            )
+        loss, _ = total_loss(PHASE1_LOSSES if phase == 1 else PHASE2_LOSSES, out, batch, objects, pnp)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
+@pytest.mark.parametrize("phase", [1, 2])
+def test_a_few_steps_reduce_the_loss_on_a_fixed_batch(fixed_batch, phase):
+    losses = _overfit(fixed_batch, phase)
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-3:]) < 0.9 * np.mean(losses[:3]), losses
+
+
+def _state(path):
+    ck = load_checkpoint(path)
+    return ck["step"], ck["model"], ck["optimizer"]["state"]
+
+
+def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny_train_dataset, tmp_path):
+    cfg = load_config(TINY_CONFIG)
+    cfg = dataclasses.replace(
+        cfg, phase1=dataclasses.replace(cfg.phase1, max_steps=4, checkpoint_every=2, val_every=100)
+    )
+    train(cfg, tiny_train_dataset, 1, tmp_path / "straight")
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_3(step, total, values):
+        if step == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(cfg, tiny_train_dataset, 1, tmp_path / "killed", on_log=kill_at_3)
+    assert load_checkpoint(tmp_path / "killed" / "last.pt")["step"] == 2
+    result = train(cfg, tiny_train_dataset, 1, tmp_path / "killed", resume=True)
+    assert result.step == 4
+    s_a, m_a, o_a = _state(tmp_path / "straight" / "last.pt")
+    s_b, m_b, o_b = _state(tmp_path / "killed" / "last.pt")
+    assert s_a == s_b == 4
+    for k in m_a:
+        assert torch.allclose(m_a[k].float(), m_b[k].float(), atol=1e-6), k
+    assert o_a.keys() == o_b.keys()
+    lines = (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()
+    assert [yaml.safe_load(x)["step"] for x in lines if "loss" in x][-1] == 4
+
+
+def test_run_folders_are_not_overwritten_and_resume_needs_a_checkpoint(tiny_train_dataset, tmp_path):
+    cfg = load_config(TINY_CONFIG)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="not empty: pass --resume"):
+        train(cfg, tiny_train_dataset, 1, tmp_path / "busy")
+    with pytest.raises(InputError, match="no last.pt"):
+        train(cfg, tiny_train_dataset, 1, tmp_path / "fresh", resume=True)
+    with pytest.raises(InputError, match="pass --init"):
+        train(cfg, tiny_train_dataset, 2, tmp_path / "p2")
+
+
+def test_a_checkpoint_holding_a_pickled_object_is_refused(tmp_path):
+    path = tmp_path / "evil.pt"
+    torch.save({"format": FORMAT, "version": 1, "payload": argparse.Namespace(cmd="rm -rf ~")}, path)
+    with pytest.raises(
+        InputError, match=r"evil.pt: refused: the file holds a pickled Python object \(argparse.Namespace\)"
+    ):
+        load_checkpoint(path)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="junk.pt: not a readable torch checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    save_checkpoint(tmp_path / "ok.pt", {"w": torch.ones(2)})
+    assert torch.equal(load_checkpoint(tmp_path / "ok.pt")["w"], torch.ones(2))
+
+
+def test_config_files_name_the_bad_option(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("phase2:\n  optim: {lrr: 1}\n")
+    with pytest.raises(InputError, match=r"c.yaml: phase2.optim: unknown option\(s\) \['lrr'\]"):
+        load_config(p)
+    p.write_text("network: {input_res: 100}\n")
+    with pytest.raises(InputError, match="network.input_res: expected a multiple of 32"):
+        load_config(p)
+
+
+def test_two_processes_see_the_global_batches_of_one():
+    one = list(GlobalBatchSampler(10, 4, 0, 1, seed=3, max_steps=6))
+    r0 = list(GlobalBatchSampler(10, 4, 0, 2, seed=3, max_steps=6))
+    r1 = list(GlobalBatchSampler(10, 4, 1, 2, seed=3, max_steps=6))
+    for full, a, b in zip(one, r0, r1, strict=True):
+        assert sorted(a + b) == sorted(full) and not set(a) & set(b)
+    resumed = list(GlobalBatchSampler(10, 4, 0, 1, seed=3, start_step=4, max_steps=6))
+    assert resumed == one[4:]
+
+
+def test_schedule_warms_up_stays_flat_then_anneals():
+    from eprogdr.train.config import OptimConfig
+
+    o = OptimConfig(warmup_steps=10, warmup_factor=0.001, anneal_point=0.5)
+    assert lr_factor(0, 100, o) == pytest.approx(0.001)
+    assert lr_factor(10, 100, o) == lr_factor(49, 100, o) == 1.0
+    assert lr_factor(75, 100, o) == pytest.approx(0.5)
+    assert lr_factor(100, 100, o) == pytest.approx(0.0)
+
+
+@pytest.mark.slow
+def test_torchrun_trains_with_two_cpu_processes(tiny_train_dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "eprogdr.cli",
+        "train",
+        "--config",
+        str(TINY_CONFIG),
+        "--dataset",
+        str(tiny_train_dataset),
+        "--phase",
+        "1",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["step"] == 4 and len(ck["rng"]) == 2
+    summary = yaml.safe_load((out / "summary.json").read_text())
+    assert summary["world_size"] == 2
+    assert len((out / "metrics.jsonl").read_text().splitlines()) >= 4  # rank 0 alone writes the log
