@@ -95,3 +95,10 @@ def predict_command(
         markup=False,
         highlight=False,
     )
+    if pred.invalid:
+        console.print(
+            f"{len(pred.invalid)} detection(s) gave no valid pose and were left out",
+            style="yellow",
+            markup=False,
+            highlight=False,
+        )

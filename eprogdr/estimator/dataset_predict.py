@@ -42,11 +42,13 @@ def ground_truth_detections(record: ImageRecord, obj_ids: Sequence[int] | None =
 
 @dataclass(frozen=True)
 class SplitPrediction:
-    """Distributions of every detection, their modes as BOP19 estimates, and the seconds per image."""
+    """Distributions of every detection, their modes as BOP19 estimates, the seconds per image, and the
+    detections that gave no valid pose (``Estimator.predict``'s ``None``)."""
 
     distributions: list[DetectionDistribution]
     estimates: list[PoseEstimate]
     image_seconds: dict[tuple[int, int], float]
+    invalid: list[Detection]
 
 
 def predict_split(
@@ -77,6 +79,7 @@ def predict_split(
     dists: list[DetectionDistribution] = []
     estimates: list[PoseEstimate] = []
     seconds: dict[tuple[int, int], float] = {}
+    invalid: list[Detection] = []
     for n, rec in enumerate(records):
         key = (rec.scene_id, rec.im_id)
         dets = (
@@ -88,16 +91,19 @@ def predict_split(
             t0 = time.perf_counter()
             out = estimator.predict(rgb, rec.camera.K, dets, depth)
             seconds[key] = time.perf_counter() - t0
-            for d in out:
+            for det, d in zip(dets, out, strict=True):
+                if d is None:
+                    invalid.append(det)
+                    continue
                 dists.append(DetectionDistribution(rec.scene_id, rec.im_id, d))
                 estimates.append(
                     PoseEstimate(rec.scene_id, rec.im_id, d.obj_id, d.score, d.mode, seconds[key])
                 )
         if on_image is not None:
             on_image(n + 1, len(records))
-    return SplitPrediction(dists, estimates, seconds)
+    return SplitPrediction(dists, estimates, seconds, invalid)
 
 
 def mean_ms_per_roi(pred: SplitPrediction) -> float:
-    n = len(pred.distributions)
+    n = len(pred.distributions) + len(pred.invalid)
     return 1000.0 * float(np.sum(list(pred.image_seconds.values()))) / max(n, 1)

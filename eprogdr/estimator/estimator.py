@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -50,6 +51,8 @@ class EstimatorOptions:
     for the initial pose. use_patch_pnp: offer the Patch-PnP pose as an initial candidate.
     depth_refine_iterations / depth_refine_threshold: GDRNPP's depth refinement (with a depth image).
     max_batch: RoIs per network forward. seed: AMIS generator seed (results are reproducible).
+    on_invalid: a detection whose correspondences give no valid pose (e.g. every point behind the camera)
+    gets ``None`` in its place (``"none"``) or raises an ``InputError`` naming it (``"raise"``).
     """
 
     num_samples: int = 512
@@ -59,6 +62,7 @@ class EstimatorOptions:
     depth_refine_threshold: float = 0.8
     max_batch: int = 64
     seed: int = 0
+    on_invalid: Literal["none", "raise"] = "none"
 
     def __post_init__(self) -> None:
         if (
@@ -71,6 +75,8 @@ class EstimatorOptions:
             raise InputError(
                 f"expected a number in [0, 1), got {self.mask_threshold!r}", field="mask_threshold"
             )
+        if self.on_invalid not in ("none", "raise"):
+            raise InputError(f"expected 'none' or 'raise', got {self.on_invalid!r}", field="on_invalid")
 
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
@@ -172,7 +178,8 @@ class Estimator:
             if not np.allclose(got, size[self.class_index[o]], rtol=0.02, atol=1e-4):
                 raise InputError(
                     f"object {o}: model box {np.round(got, 4).tolist()} m, the checkpoint's "
-                    f"{np.round(size[self.class_index[o]], 4).tolist()} m (another mesh, or other units)",
+                    f"{np.round(size[self.class_index[o]].astype(float), 4).tolist()} m "
+                    "(another mesh, or other units)",
                     path=where,
                 )
 
@@ -186,10 +193,12 @@ class Estimator:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise InputError("expected finite (3, 3) intrinsics with fx, fy > 0", field="K")
         H, W = image.shape[:2]
-        if not (0 < K[0, 2] < W and 0 < K[1, 2] < H):
+        # A real principal point lies near the image centre; one outside the middle half means K was
+        # calibrated for another resolution (a resized or cropped image), which would put every pose off.
+        if not (0.25 * W < K[0, 2] < 0.75 * W and 0.25 * H < K[1, 2] < 0.75 * H):
             raise InputError(
-                f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside the {W}x{H} image: the "
-                "intrinsics are for another image size",
+                f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside the middle of the {W}x{H} "
+                "image: the intrinsics are for another image size",
                 field="K",
             )
         return image, K
@@ -229,8 +238,10 @@ class Estimator:
         K: np.ndarray,
         detections: Sequence[Detection],
         depth: np.ndarray | None = None,
-    ) -> list[PoseDistribution]:
+    ) -> list[PoseDistribution | None]:
         """One :class:`PoseDistribution` of ``T_cam_obj`` per detection, in order ([] for none).
+
+        ``None`` where a detection's correspondences give no valid pose (``options.on_invalid``).
 
         image (H, W, 3) uint8 RGB; K (3, 3); detections: boxes ``(x, y, w, h)`` px with obj_id and score;
         depth (H, W) metres (0 = no reading), optional.
@@ -249,13 +260,13 @@ class Estimator:
                 raise InputError(
                     "depth refinement renders the objects: build the estimator with models=", field="models"
                 )
-        out_all: list[PoseDistribution] = []
+        out_all: list[PoseDistribution | None] = []
         step = self.options.max_batch
         for start in range(0, len(detections), step):
             out_all += self._predict_chunk(image, K, detections[start : start + step], depth)
         return out_all
 
-    def _predict_chunk(self, image, K, detections, depth) -> list[PoseDistribution]:
+    def _predict_chunk(self, image, K, detections, depth) -> list[PoseDistribution | None]:
         o = self.options
         out, batch, crops = self.forward(image, K, detections)
         mask = mask_probability(out.head.mask_visib).flatten(1)  # (B, N)
@@ -282,15 +293,11 @@ class Estimator:
             options=DistributionOptions(on_invalid="none"),
             candidates=cands,
         )
-        result = []
+        result: list[PoseDistribution | None] = []
         for i, dist in enumerate(dists):
-            if dist is None:
-                raise InputError(
-                    f"detection {i}: no pose could be solved from its correspondences "
-                    "(degenerate network output)",
-                    field="detections",
-                )
-            if depth is not None:
+            if dist is None and o.on_invalid == "raise":
+                raise InputError(f"detection {i}: no valid pose from its correspondences", field="detections")
+            if dist is not None and depth is not None:
                 dist = self._refine(dist, depth, K, crops[i], out, mask, i, detections[i].obj_id)
             result.append(dist)
         return result
@@ -324,7 +331,7 @@ class Estimator:
             )
         depth = load_depth(record) if record.depth_path is not None and self.models is not None else None
         dists = self.predict(load_rgb(record), record.camera.K, detections, depth)
-        return [DetectionDistribution(record.scene_id, record.im_id, d) for d in dists]
+        return [DetectionDistribution(record.scene_id, record.im_id, d) for d in dists if d is not None]
 
 
 def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) -> None:

@@ -1,0 +1,247 @@
+"""The per-view estimator: the PoseDistribution contract, batching, borders, bad input, and a predict file
+that goes straight into ``sceneopt optimize``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from typer.testing import CliRunner
+
+from eprogdr.bop.dataset import BopDataset, load_rgb
+from eprogdr.bop.detections import Detection
+from eprogdr.bop.results import read_results_csv
+from eprogdr.cli import app as eprogdr_app
+from eprogdr.data.crop import inference_crop
+from eprogdr.distribution import PoseDistribution, load_distributions
+from eprogdr.errors import InputError
+from eprogdr.estimator import DEMO, Estimator, EstimatorOptions
+from eprogdr.estimator.dataset_predict import ground_truth_detections
+from eprogdr.estimator.depth_refine import depth_refine_translation, translate_distribution
+from eprogdr.render import RenderInstance, render_depth, render_scene
+from eprogdr.sources import DistributionSource
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def dataset(tiny_multiview_dataset):
+    return BopDataset(tiny_multiview_dataset)
+
+
+@pytest.fixture(scope="module")
+def estimator(tiny_checkpoints, dataset):
+    return Estimator.from_checkpoint(
+        tiny_checkpoints["phase2"],
+        device="cpu",
+        models=dataset.models(),
+        options=EstimatorOptions(num_samples=32),
+    )
+
+
+def _image(dataset):
+    rec = dataset.image("test", 0, 0)
+    return rec, load_rgb(rec), ground_truth_detections(rec)
+
+
+def test_several_detections_give_one_valid_distribution_each(estimator, dataset):
+    rec, img, dets = _image(dataset)
+    assert len(dets) >= 3
+    dists = estimator.predict(img, rec.camera.K, dets)
+    assert len(dists) == len(dets)
+    for d, det in zip(dists, dets, strict=True):
+        assert isinstance(d, PoseDistribution)  # its constructor checks the whole contract
+        assert d.obj_id == det.obj_id and d.num_samples == 32 and np.allclose(d.bbox, det.bbox)
+    # batched over detections: the same result one at a time
+    one = estimator.predict(img, rec.camera.K, dets[:1])[0]
+    assert np.allclose(one.mode, dists[0].mode, atol=1e-4)
+
+
+def test_no_detection_gives_an_empty_list(estimator, dataset):
+    rec, img, _ = _image(dataset)
+    assert estimator.predict(img, rec.camera.K, []) == []
+
+
+def test_crops_at_image_borders_work(estimator, dataset):
+    rec, img, dets = _image(dataset)
+    H, W = img.shape[:2]
+    border = [
+        Detection(0, 0, dets[0].obj_id, (-15.0, -10.0, 40.0, 35.0), 0.9),
+        Detection(0, 0, dets[0].obj_id, (W - 20.0, H - 25.0, 60.0, 60.0), 0.8),
+    ]
+    assert len(estimator.predict(img, rec.camera.K, border)) == 2
+
+
+def test_bad_input_gets_a_clear_error(estimator, dataset):
+    rec, img, dets = _image(dataset)
+    H, W = img.shape[:2]
+    with pytest.raises(InputError, match=r"detections\[1\].bbox: box .* lies outside the 160x120 image"):
+        estimator.predict(
+            img, rec.camera.K, [dets[0], Detection(0, 0, dets[0].obj_id, (W + 5.0, 10, 20, 20), 1)]
+        )
+    with pytest.raises(
+        InputError, match="principal point .* outside the middle of the 80x60 image: the intrinsics are for"
+    ):
+        estimator.predict(img[::2, ::2].copy(), rec.camera.K, dets)
+    with pytest.raises(
+        InputError, match=r"obj_id 2 is not one the checkpoint was trained for \(\[1, 3, 5, 6\]\)"
+    ):
+        estimator.predict(img, rec.camera.K, [Detection(0, 0, 2, (10.0, 10, 20, 20), 1)])
+    with pytest.raises(InputError, match="expected the image's size"):
+        estimator.predict(img, rec.camera.K, dets, depth=np.zeros((10, 10)))
+
+
+def test_a_checkpoint_for_other_objects_is_refused(estimator, dataset):
+    from eprogdr.synth.objects import demo_object
+
+    with pytest.raises(InputError, match=r"trained for objects \[1, 3, 5, 6\], the models are \[1, 2\]"):
+        estimator.check_models({1: demo_object(1), 2: demo_object(2)})
+    models = dict(dataset.models())
+    scaled = demo_object(1)
+    mesh = scaled.mesh.copy()
+    mesh.apply_scale(1000.0)  # the same mesh in millimetres
+    from eprogdr.bop.records import ObjectModel
+
+    models[1] = ObjectModel(
+        1,
+        mesh,
+        scaled.diameter * 1000,
+        scaled.bbox_min * 1000,
+        scaled.bbox_size * 1000,
+        scaled.symmetries_discrete,
+    )
+    with pytest.raises(InputError, match=r"object 1: model box \[139.0, 50.0, 130.0\] m, the checkpoint.s \[0.139, 0.05, 0.13\] m \(another mesh, or other units\)"):
+        estimator.check_models(models)
+
+
+def test_the_estimator_is_a_distribution_source(estimator, dataset):
+    assert isinstance(estimator, DistributionSource)
+    rec, _, dets = _image(dataset)
+    out = estimator.distributions_for_image(rec, dets)
+    assert [(d.scene_id, d.im_id) for d in out] == [(0, 0)] * len(dets)
+
+
+def test_depth_refinement_recovers_the_depth_and_moves_every_sample():
+    mesh = trimesh.creation.box(extents=(0.06, 0.05, 0.04))
+    K = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]])
+    T_true = np.eye(4)
+    T_true[:3, 3] = [0.02, -0.01, 0.5]
+    depth = render_depth(mesh, T_true, K, 160, 120)
+    T_est = T_true.copy()
+    T_est[:3, 3] *= 1.08  # 4 cm too far along the ray, as a monocular depth error
+    x, y = np.nonzero(depth.T)
+    crop = inference_crop(np.array([x.min(), y.min(), x.max() - x.min(), y.max() - y.min()]), (160, 120))
+    from eprogdr.data.crop import crop_intrinsics
+
+    R = 16
+    xyz = render_scene([RenderInstance(mesh, T_true, 0)], crop_intrinsics(K, crop, R), R, R, amodal=False).xyz
+    dt = depth_refine_translation(T_est, mesh, depth, K, crop, xyz.transpose(2, 0, 1), np.ones((R, R)), res=R)
+    assert np.linalg.norm(T_est[:3, 3] + dt - T_true[:3, 3]) < 0.004
+    samples = np.tile(T_est, (3, 1, 1))
+    dist = PoseDistribution(
+        obj_id=1,
+        score=1.0,
+        bbox=np.zeros(4),
+        mode=T_est,
+        covariance=np.eye(6) * 1e-4,
+        samples=samples,
+        log_weights=np.log(np.full(3, 1 / 3)),
+        log_density=np.zeros(3),
+        cost_at_mode=0.0,
+    )
+    moved = translate_distribution(dist, dt)
+    assert np.allclose(moved.samples[:, :3, 3], T_est[:3, 3] + dt) and np.allclose(moved.log_density, 0)
+    assert np.allclose(moved.mode[:3, :3], T_est[:3, :3])
+
+
+def test_predict_writes_a_file_that_sceneopt_optimize_takes(
+    tiny_checkpoints, tiny_multiview_dataset, tmp_path
+):
+    from sceneopt.cli import app as sceneopt_app
+
+    out, results = tmp_path / "dists.npz", tmp_path / "results.csv"
+    r = runner.invoke(
+        eprogdr_app,
+        [
+            "predict",
+            "--dataset",
+            str(tiny_multiview_dataset),
+            "--split",
+            "test",
+            "--checkpoint",
+            str(tiny_checkpoints["phase2"]),
+            "--detections",
+            "gt",
+            "--out",
+            str(out),
+            "--results",
+            str(results),
+            "--num-samples",
+            "16",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    dists = load_distributions(out)
+    est = read_results_csv(results)
+    assert len(dists) == len(est) > 0 and all(e.time > 0 for e in est)
+    r = runner.invoke(
+        sceneopt_app,
+        [
+            "optimize",
+            "--dataset",
+            str(tiny_multiview_dataset),
+            "--split",
+            "test",
+            "--distributions",
+            str(out),
+            "--out",
+            str(tmp_path / "fused"),
+            "--no-rrd",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "fused" / "results.csv").is_file()
+    # an existing output is refused without --overwrite
+    r = runner.invoke(
+        eprogdr_app,
+        [
+            "predict",
+            "--dataset",
+            str(tiny_multiview_dataset),
+            "--checkpoint",
+            str(tiny_checkpoints["phase2"]),
+            "--out",
+            str(out),
+        ],
+    )
+    assert r.exit_code == 2 and "exists; pass --overwrite" in r.output
+
+
+def test_predict_refuses_a_checkpoint_for_other_objects(tiny_checkpoints, tmp_path):
+    from eprogdr.synth import SynthConfig, generate_dataset
+
+    other = generate_dataset(
+        tmp_path / "other",
+        SynthConfig(split="test", n_scenes=1, views=1, width=96, height=72, object_ids=(2,)),
+        show_progress=False,
+    )
+    r = runner.invoke(
+        eprogdr_app,
+        [
+            "predict",
+            "--dataset",
+            str(other),
+            "--checkpoint",
+            str(tiny_checkpoints["phase2"]),
+            "--out",
+            str(tmp_path / "d.npz"),
+        ],
+    )
+    assert r.exit_code == 2 and "trained for objects [1, 3, 5, 6], the models are [2]" in r.output
+
+
+def test_the_demo_checkpoint_loads_by_name():
+    est = Estimator.from_checkpoint(DEMO, device="cpu")
+    assert est.obj_ids == (1, 2, 3, 4, 5, 6) and est.models is not None
+    assert all(p.dtype == torch.float32 for p in est.model.parameters())
