@@ -51,6 +51,7 @@ from eprogdr.bop.results import PoseEstimate  # noqa: E402
 from eprogdr.geometry import (  # noqa: E402
     bbox_corners,  # noqa: E402
     invert_pose,
+    look_at,
     make_pose,
     rotation_angle,
     se3_exp,
@@ -59,7 +60,6 @@ from eprogdr.geometry import (  # noqa: E402
 from eprogdr.metrics.evaluate import evaluate  # noqa: E402
 from eprogdr.simulate import SimulatorConfig, simulate_distributions  # noqa: E402
 from eprogdr.synth import SynthConfig, generate_dataset  # noqa: E402
-from eprogdr.synth.cameras import look_at  # noqa: E402
 from sceneopt.frontend.initialization import align_to_priors  # noqa: E402
 from sceneopt.graph.solver import SceneSolverOptions, solve_scene  # noqa: E402
 from sceneopt.outputs.export import scene_to_pose_estimates  # noqa: E402

@@ -1,11 +1,13 @@
-"""Rigid-transform helpers in NumPy, batched over leading dimensions.
+"""Rigid-transform helpers in NumPy, batched over leading dimensions: the one implementation of
+each piece of SE(3) maths in the project (the multi-view layer imports them from here).
 
-Conventions (``shared/specs/conventions.md``): ``T_a_b`` maps points of frame ``b`` into
+Conventions (``docs/conventions.md``): ``T_a_b`` maps points of frame ``b`` into
 frame ``a``; tangent vectors follow GTSAM's ``Pose3``: ``T ⊕ ξ = T · Exp(ξ)``, with
-``ξ = [ω, v]`` (rotation first). ``se3_exp``/``se3_log`` match ``gtsam.Pose3.Expmap``/
-``Logmap`` and are written here (and tested against gtsam) because ``eprogdr`` must not
-depend on the optimization side, and the multi-view layer needs them vectorized over
-thousands of samples, which gtsam's per-pose Python calls are not.
+``ξ = [ω, v]`` (rotation first). ``se3_exp``/``se3_log`` and the right Jacobians match
+``gtsam.Pose3.Expmap``/``Logmap``/``ExpmapDerivative``/``LogmapDerivative`` and are written here
+(and tested against gtsam) because ``eprogdr`` must not depend on the optimization side, and the
+multi-view layer needs them vectorized over thousands of poses, which gtsam's per-pose Python
+calls are not.
 """
 
 from __future__ import annotations
@@ -118,14 +120,46 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return out
 
 
+# Below this angle the closed forms lose digits to cancellation ((θ - sin θ)/θ³ and the Q-block
+# coefficients ~ θ⁵/θ⁵); the series are exact to ~θ⁶ ≈ 1e-8 relative there.
+_SMALL = 0.05
+
+
+def _coefficients(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Series-safe scalar coefficients of the SO(3)/SE(3) Jacobians, th: (...,) -> a, b, q2, q3:
+    a = (θ - sin θ)/θ³, b = (1 - cos θ)/θ², and the two higher ones of Barfoot's Q block."""
+    small = th < _SMALL
+    t = np.where(small, 1.0, th)
+    t2, s, c = t * t, np.sin(t), np.cos(t)
+    th2 = th * th
+    th4 = th2 * th2
+    b = np.where(small, 0.5 - th2 / 24.0 + th4 / 720.0, (1.0 - c) / t2)
+    a = np.where(small, 1.0 / 6.0 - th2 / 120.0 + th4 / 5040.0, (t - s) / (t2 * t))
+    q2 = np.where(small, 1.0 / 24.0 - th2 / 720.0 + th4 / 40320.0, (t2 + 2.0 * c - 2.0) / (2.0 * t2 * t2))
+    q3 = np.where(
+        small, 1.0 / 120.0 - th2 / 2520.0 + th4 / 120960.0, (2.0 * t - 3.0 * s + t * c) / (2.0 * t2 * t2 * t)
+    )
+    return a, b, q2, q3
+
+
 def _so3_left_jacobian(w: np.ndarray) -> np.ndarray:
-    th2 = np.sum(w * w, -1)[..., None, None]
-    th = np.sqrt(th2)
-    small = th2 < 1e-10
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
-    c = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - np.sin(th)) / np.where(small, 1.0, th2 * th))
+    """J_l(ω) = I + b W + a W², (..., 3, 3)."""
+    a, b, _, _ = _coefficients(np.linalg.norm(w, axis=-1))
     W = hat(w)
-    return np.eye(3) + b * W + c * (W @ W)
+    return np.eye(3) + b[..., None, None] * W + a[..., None, None] * (W @ W)
+
+
+def _so3_left_jacobian_inverse(w: np.ndarray) -> np.ndarray:
+    """J_l⁻¹(ω) = I − ½W + (1/θ² − cot(θ/2)/(2θ)) W², (..., 3, 3), closed form (no linear solve).
+
+    cot(θ/2) stands for (1 + cos θ)/sin θ, which is 0/0 at θ = π."""
+    th = np.linalg.norm(w, axis=-1)
+    small = th < _SMALL
+    t = np.where(small, 1.0, th)
+    series = 1.0 / 12.0 + th**2 / 720.0 + th**4 / 30240.0
+    d = np.where(small, series, 1.0 / t**2 - 0.5 / (t * np.tan(0.5 * t)))
+    W = hat(w)
+    return np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
@@ -136,11 +170,48 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:
-    """T: (..., 4, 4) -> xi (..., 6) = [ω, v], as ``gtsam.Pose3.Logmap``."""
+    """T: (..., 4, 4) -> xi (..., 6) = [ω, v], as ``gtsam.Pose3.Logmap``; v = J_l⁻¹(ω) t."""
     T = np.asarray(T, dtype=np.float64)
     w = so3_log(T[..., :3, :3])
-    v = np.linalg.solve(_so3_left_jacobian(w), T[..., :3, 3:4])[..., 0]
+    v = (_so3_left_jacobian_inverse(w) @ T[..., :3, 3:4])[..., 0]
     return np.concatenate([w, v], -1)
+
+
+def se3_left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Left Jacobian J_l(ξ): (..., 6, 6) of ξ: (..., 6), [ω, v] ordering (Barfoot's Q block:
+    T. D. Barfoot, *State Estimation for Robotics*, Cambridge University Press 2017, §7.1.5)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    w, v = xi[..., :3], xi[..., 3:]
+    a, b, q2, q3 = (x[..., None, None] for x in _coefficients(np.linalg.norm(w, axis=-1)))
+    W, Vh = hat(w), hat(v)
+    WW = W @ W
+    J3 = np.eye(3) + b * W + a * WW
+    WV, VW = W @ Vh, Vh @ W
+    WVW = WV @ W
+    Q = 0.5 * Vh + a * (WV + VW + WVW) + q2 * (WW @ Vh + VW @ W - 3.0 * WVW) + q3 * (WVW @ W + W @ WVW)
+    J = np.zeros(xi.shape[:-1] + (6, 6))
+    J[..., :3, :3] = J3
+    J[..., 3:, 3:] = J3
+    J[..., 3:, :3] = Q
+    return J
+
+
+def se3_right_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Right Jacobian J_r(ξ) = J_l(-ξ): (..., 6, 6), as ``gtsam.Pose3.ExpmapDerivative``."""
+    return se3_left_jacobian(-np.asarray(xi, dtype=np.float64))
+
+
+def se3_right_jacobian_inverse(xi: np.ndarray) -> np.ndarray:
+    """J_r⁻¹(ξ): (..., 6, 6), as ``gtsam.Pose3.LogmapDerivative`` (block-triangular inverse);
+    ``Log(Exp(ξ) Exp(δ)) ≈ ξ + J_r⁻¹(ξ) δ``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    J = se3_right_jacobian(xi)
+    Ainv = _so3_left_jacobian_inverse(-xi[..., :3])  # J_r(ω)⁻¹ = J_l(−ω)⁻¹
+    out = np.zeros_like(J)
+    out[..., :3, :3] = Ainv
+    out[..., 3:, 3:] = Ainv
+    out[..., 3:, :3] = -Ainv @ J[..., 3:, :3] @ Ainv
+    return out
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:
@@ -159,3 +230,47 @@ def bbox_corners(bbox_min: np.ndarray, bbox_size: np.ndarray) -> np.ndarray:
     lo = np.asarray(bbox_min, dtype=np.float64)
     hi = lo + np.asarray(bbox_size, dtype=np.float64)
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """T_world_cam (4, 4) of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at
+    ``target``, image "up" = world +z. ``roll`` (rad) rotates the camera about its optical axis,
+    positive from image x towards image y (clockwise as seen from behind the camera, so the
+    image content turns counter-clockwise). A view along ±z, where "up" is undefined, is refused."""
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0])
+    y = -up + np.dot(up, z) * z  # image y points down: minus world up, made orthogonal to the view ray
+    norm = np.linalg.norm(y)
+    if norm < 1e-9:
+        raise ValueError("look_at: the view direction is parallel to world +z, so image up is undefined")
+    y /= norm
+    x = np.cross(y, z)
+    R = np.stack([x, y, z], axis=1)
+    c, s = np.cos(roll), np.sin(roll)
+    R_roll = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return make_pose(R @ R_roll, eye)
+
+
+def nearest_symmetry(M: np.ndarray, symmetries: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """argmin_S Σ_i ‖M S p_i − p_i‖² (CosyPose's S* criterion: Labbé et al., ECCV 2020).
+
+    M: (..., 4, 4) relative pose; symmetries: (S, 4, 4); corners: (P, 3) -> index (...,). For two
+    poses T1, T2 of one object, ``M = T2⁻¹ T1`` gives the copy ``T1 S`` nearest ``T2`` (a rigid
+    ``T2`` does not change distances). The squared distance is expanded so that no (..., S, P, 3)
+    array is formed: with M = (R, t) and q_i = S p_i, Σ_i ‖M q_i − p_i‖² = Σ_i ‖q_i‖² + 2 tᵀR Σ_i q_i
+    − 2 ⟨R, Σ_i p_i q_iᵀ⟩ + (terms without S): one (..., 12) x (12, S) product.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    symmetries = np.asarray(symmetries, dtype=np.float64)
+    corners = np.asarray(corners, dtype=np.float64)
+    q = np.einsum("sij,pj->spi", symmetries[:, :3, :3], corners) + symmetries[:, None, :3, 3]  # (S, P, 3)
+    c = np.einsum("spi,spi->s", q, q)
+    Q = q.sum(axis=1)  # (S, 3)
+    P = np.einsum("pi,spj->sij", corners, q)  # Σ_i p_i q_iᵀ: (S, 3, 3)
+    R, t = M[..., :3, :3], M[..., :3, 3]
+    u = (np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]  # Rᵀt, so tᵀR Q = uᵀQ
+    feats = np.concatenate([u, R.reshape(R.shape[:-2] + (9,))], axis=-1)  # (..., 12)
+    W = np.concatenate([2.0 * Q.T, -2.0 * P.reshape(-1, 9).T], axis=0)  # (12, S)
+    return np.argmin(feats @ W + c, axis=-1)

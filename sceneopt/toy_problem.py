@@ -13,20 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eprogdr.geometry import invert_pose, make_pose, se3_exp
+from eprogdr.geometry import invert_pose, look_at, se3_exp
 from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """T_world_cam (4, 4) of a camera at ``eye`` looking at ``target`` (z forward, y down)."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        x = np.cross(z, np.array([1.0, 0.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return make_pose(np.stack([x, y, z], axis=1), eye)
 
 
 @dataclass(frozen=True, eq=False)

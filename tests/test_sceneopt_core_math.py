@@ -1,4 +1,4 @@
-"""Mixture residual math, SE(3) Jacobians and the CustomFactor wrappers of the solver core."""
+"""Mixture residual math and the mixture CustomFactor of the solver core."""
 
 from __future__ import annotations
 
@@ -8,8 +8,6 @@ import pytest
 
 from eprogdr.geometry import se3_exp
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
-from sceneopt.graph.factors.max_mixture import max_mixture_factor
-from sceneopt.graph.factors.max_sum import max_sum_factor
 from sceneopt.graph.factors.mixture_math import (
     DAMPING_D,
     between_errors,
@@ -18,7 +16,6 @@ from sceneopt.graph.factors.mixture_math import (
     whiten,
 )
 from sceneopt.graph.factors.mixture_model import DetectionMixture, stack_mixtures
-from sceneopt.graph.factors.se3_jacobians import pose_log, se3_right_jacobian, se3_right_jacobian_inverse
 
 C, O = gtsam.symbol("c", 0), gtsam.symbol("o", 0)
 
@@ -31,17 +28,6 @@ def _mixture(rng: np.random.Generator, k: int = 3, spread: float = 0.2) -> Detec
     w = rng.dirichlet(np.ones(k))
     logc = np.log(w) - np.log(np.diagonal(L, axis1=1, axis2=2)).sum(1)
     return DetectionMixture(0, Z, covs, np.linalg.inv(L), logc, w)
-
-
-@pytest.mark.parametrize("angle", [1e-9, 1e-4, 0.01, 0.3, 1.5, 3.0, np.pi - 1e-4])
-def test_se3_jacobians_and_log_match_gtsam(angle):
-    rng = np.random.default_rng(int(angle * 1000))
-    xi = rng.normal(size=6)
-    xi[:3] *= angle / np.linalg.norm(xi[:3])
-    T = gtsam.Pose3.Expmap(xi)
-    np.testing.assert_allclose(se3_right_jacobian(xi), gtsam.Pose3.ExpmapDerivative(xi), atol=1e-12)
-    np.testing.assert_allclose(se3_right_jacobian_inverse(xi), gtsam.Pose3.LogmapDerivative(T), atol=1e-10)
-    np.testing.assert_allclose(pose_log(T.matrix()), gtsam.Pose3.Logmap(T), atol=1e-10)
 
 
 def test_between_errors_match_gtsam_between_factor():
@@ -95,8 +81,10 @@ def test_custom_factor_jacobian_matches_finite_differences(kind, fixed_camera):
     mix = _mixture(rng)
     T_wc, T_wo = se3_exp(rng.normal(size=6) * 0.3), se3_exp(rng.normal(size=6) * 0.3)
     T_wo = T_wc @ mix.Z[1] @ se3_exp(rng.normal(size=6) * 0.05)  # between two components
-    make = max_sum_factor if kind == "max-sum" else max_mixture_factor
-    f = make(mix, O, T_world_cam=T_wc) if fixed_camera else make(mix, O, cam_key=C)
+    if fixed_camera:
+        f = mixture_custom_factor(kind, mix, O, T_world_cam=T_wc)
+    else:
+        f = mixture_custom_factor(kind, mix, O, cam_key=C)
 
     def values(d: np.ndarray) -> gtsam.Values:
         v = gtsam.Values()

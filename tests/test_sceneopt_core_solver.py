@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import bbox_corners, invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from eprogdr.geometry import bbox_corners, invert_pose, look_at, make_pose, se3_exp, se3_log, so3_exp
 from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.graph.estimate_report import marginal_covariances
 from sceneopt.graph.solver import SceneSolverOptions, solve_scene
 from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
-from sceneopt.toy_problem import look_at, toy_scene
+from sceneopt.toy_problem import toy_scene
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 COV = np.diag([0.02**2] * 3 + [0.01**2] * 3)

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from eprogdr.bop.records import Camera, GTInfo, GTInstance, ImageRecord, ObjectModel, Scene
-from eprogdr.geometry import invert_pose, make_pose, so3_exp
-from eprogdr.synth.cameras import intrinsics, look_at
+from eprogdr.geometry import invert_pose, look_at, make_pose, so3_exp
+from eprogdr.synth.cameras import intrinsics
 from eprogdr.synth.objects import demo_objects
 
 WIDTH, HEIGHT = 640, 480

@@ -178,3 +178,29 @@ def test_config_errors_name_the_file_and_field(tmp_path):
         SimulatorConfig.preset("noisy")
     with pytest.raises(InputError, match="simulator.sigma_px"):
         SimulatorConfig(sigma_px=0.0)
+
+
+def test_laplace_covariance_is_the_inverse_gauss_newton_information_of_the_corner_projections():
+    from eprogdr.geometry import se3_exp
+    from eprogdr.simulate import laplace_covariance
+
+    rng = np.random.default_rng(4)
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
+    corners = bbox_corners(np.array([-0.04, -0.03, -0.05]), np.array([0.08, 0.06, 0.1]))
+    T = make_pose(se3_exp(np.r_[rng.normal(size=3), 0, 0, 0])[:3, :3], np.array([0.05, -0.02, 0.7]))
+
+    def project(xi):
+        p = corners @ (T @ se3_exp(xi))[:3, :3].T + (T @ se3_exp(xi))[:3, 3]
+        return (p @ K.T)[:, :2] / p[:, 2:3]
+
+    # Independent truth: central finite differences of the projection, not the analytic chain rule.
+    J = np.stack([(project(h) - project(-h)).ravel() / 2e-6 for h in 1e-6 * np.eye(6)], axis=1)
+    sigma = 1.5
+    expected = np.linalg.inv(J.T @ J / sigma**2)
+    got = laplace_covariance(T, K, corners, sigma)
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-12)
+    # Depth noise adds σ_z² along the ray to the centre, in the object frame's translation part.
+    ray = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    u = np.r_[np.zeros(3), T[:3, :3].T @ ray]
+    with_depth = laplace_covariance(T, K, corners, sigma, 0.01)
+    np.testing.assert_allclose(with_depth - got, 1e-4 * np.outer(u, u), atol=1e-9)

@@ -10,11 +10,11 @@ import trimesh
 
 from eprogdr.bop.records import ObjectModel
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, is_rotation, transform_points
+from eprogdr.geometry import is_rotation, look_at, transform_points
 from eprogdr.render import RenderInstance, Shading, render_depth, render_scene
 from eprogdr.synth.annotate import annotate
 from eprogdr.synth.backdrop import Table, render_table
-from eprogdr.synth.cameras import CameraRanges, intrinsics, look_at, random_cameras, ring_cameras
+from eprogdr.synth.cameras import CameraRanges, intrinsics, random_cameras, ring_cameras
 from eprogdr.synth.layout import (
     LayoutConfig,
     _footprint,
@@ -41,17 +41,6 @@ def test_intrinsics_have_the_requested_field_of_view():
     assert (K[0, 2], K[1, 2]) == (319.5, 239.5)
     with pytest.raises(InputError, match="hfov"):
         intrinsics(640, 480, 200.0)
-
-
-def test_look_at_points_the_optical_axis_at_the_target_with_image_up_along_world_z():
-    eye, target = np.array([0.4, -0.3, 0.5]), np.array([0.01, 0.02, 0.03])
-    T = look_at(eye, target)
-    assert is_rotation(T[:3, :3])
-    z = T[:3, 2]
-    np.testing.assert_allclose(z, (target - eye) / np.linalg.norm(target - eye), atol=1e-12)
-    assert T[:3, 1] @ np.array([0, 0, 1.0]) < 0  # image y (down) points down in the world
-    p_cam = transform_points(invert_pose(T), target[None])[0]
-    np.testing.assert_allclose(p_cam[:2], 0, atol=1e-12)
 
 
 def test_cameras_stay_within_their_ranges():

@@ -37,7 +37,7 @@ from eprogdr.bop.records import ImageRecord, ObjectModel
 from eprogdr.bop.symmetry import symmetry_transforms
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
-from eprogdr.geometry import adjoint, bbox_corners, invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from eprogdr.geometry import adjoint, bbox_corners, hat, invert_pose, make_pose, se3_exp, se3_log, so3_exp
 from eprogdr.text_files import load_mapping
 
 _LOG_2 = math.log(2.0)
@@ -197,11 +197,7 @@ def laplace_covariance(
     J_proj[:, 1, 1] = fy / z
     J_proj[:, 1, 2] = -fy * y / z**2
     # d p_cam / d ξ = R [-[p]x, I]
-    skew = np.zeros((len(corners), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = -corners[:, 2], corners[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = corners[:, 2], -corners[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = -corners[:, 1], corners[:, 0]
-    J_pt = np.concatenate([-R @ skew, np.broadcast_to(R, (len(pc), 3, 3))], axis=2)  # (P, 3, 6)
+    J_pt = np.concatenate([-R @ hat(corners), np.broadcast_to(R, (len(pc), 3, 3))], axis=2)  # (P, 3, 6)
     J = np.einsum("pij,pjk->pik", J_proj, J_pt).reshape(-1, 6)
     info = J.T @ J / sigma_px**2
     cov = np.linalg.inv(info + 1e-9 * np.eye(6) * np.trace(info))

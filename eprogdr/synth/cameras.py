@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import make_pose
+from eprogdr.geometry import look_at
 
 
 @dataclass(frozen=True)
@@ -62,24 +62,6 @@ def intrinsics(width: int, height: int, hfov_deg: float = 60.0) -> np.ndarray:
         )
     f = 0.5 * width / math.tan(0.5 * math.radians(hfov_deg))
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """T_world_cam (4, 4) of an OpenCV camera at ``eye`` looking at ``target``, image "up" = world +z.
-
-    ``roll`` rotates the camera about its optical axis (positive = clockwise in the image).
-    """
-    eye = np.asarray(eye, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - eye
-    z /= np.linalg.norm(z)
-    up = np.array([0.0, 0.0, 1.0])
-    y = -up + np.dot(up, z) * z  # image y points down: minus world up, made orthogonal to the view ray
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    R = np.stack([x, y, z], axis=1)
-    c, s = math.cos(roll), math.sin(roll)
-    R_roll = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return make_pose(R @ R_roll, eye)
 
 
 def _spherical(target: np.ndarray, distance: float, elevation: float, azimuth: float) -> np.ndarray:

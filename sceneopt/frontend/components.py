@@ -18,9 +18,8 @@ import numpy as np
 
 from eprogdr.distribution import PoseDistribution
 from eprogdr.errors import InputError
-from eprogdr.geometry import hat, invert_pose, is_rotation, se3_exp
+from eprogdr.geometry import hat, invert_pose, is_rotation, se3_exp, se3_log
 from sceneopt.frontend.symmetric_distance import symmetric_distance
-from sceneopt.graph.factors.se3_jacobians import pose_log
 from sceneopt.problem import Detection, MixtureComponent
 
 
@@ -126,13 +125,13 @@ def _cluster_mean(
     wn = w / w.sum()
     for _ in range(iters):
         _, best = symmetric_distance(X, mu, corners, symmetries)
-        xi = pose_log(invert_pose(mu)[None] @ X @ symmetries[best])
+        xi = se3_log(invert_pose(mu)[None] @ X @ symmetries[best])
         step = wn @ xi
         mu = mu @ se3_exp(step)
         if np.max(np.abs(step)) < 1e-12:
             break
     _, best = symmetric_distance(X, mu, corners, symmetries)
-    xi = pose_log(invert_pose(mu)[None] @ X @ symmetries[best])
+    xi = se3_log(invert_pose(mu)[None] @ X @ symmetries[best])
     return mu, xi
 
 

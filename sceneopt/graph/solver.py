@@ -17,12 +17,11 @@ import gtsam
 import numpy as np
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, se3_log
+from eprogdr.geometry import invert_pose, se3_log, se3_right_jacobian_inverse
 from sceneopt.graph.estimate_report import build_estimate, marginal_covariances, snapshot
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
 from sceneopt.graph.factors.hybrid import hybrid_object_modes
 from sceneopt.graph.factors.robust_gaussian import component_factor, robust_gaussian_factor, top_component
-from sceneopt.graph.factors.se3_jacobians import se3_right_jacobian_inverse
 from sceneopt.graph.layout import SceneLayout, aligned_mixture, build_layout, camera_key, object_key
 from sceneopt.graph.levenberg_marquardt import (
     LMSettings,

@@ -21,8 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from eprogdr.geometry import adjoint, invert_pose
-from sceneopt.graph.factors.se3_jacobians import pose_log, se3_right_jacobian_inverse
+from eprogdr.geometry import adjoint, invert_pose, se3_log, se3_right_jacobian_inverse
 
 DAMPING_D = 10.0
 KINDS = ("max-sum", "max")
@@ -39,7 +38,7 @@ def between_errors(
     """
     T_cam_obj = invert_pose(T_world_cam) @ T_world_obj  # (N, 4, 4)
     E = invert_pose(Z) @ T_cam_obj[:, None]
-    e = pose_log(E)
+    e = se3_log(E)
     if not jacobians:
         return e, None, None
     H_obj = se3_right_jacobian_inverse(e)

@@ -1,34 +1,17 @@
-"""Re-align mixture components to the symmetry copy nearest the current estimate (CosyPose §1.5).
+"""Re-align mixture components to the symmetry copy nearest the current estimate.
 
 A component (Z, Σ) of a symmetric object stands for all its copies (Z S, Ad_{S⁻¹} Σ Ad_{S⁻¹}ᵀ).
-At each evaluation we keep the copy whose corners are nearest (mean squared corner distance,
-CosyPose's S* criterion) to the current object pose seen from the current camera; this is a
-max-mixture over the symmetric copies. Whitening follows: r = R η = (R Ad_S) ξ'.
-
-The squared distance is expanded so that no (N, K, S, P, 3) array is formed: with
-M = T_cam_obj⁻¹ Z = (R, t) and q_i = S p_i, Σ_i ‖M q_i − p_i‖² = Σ_i ‖q_i‖² + 2 tᵀR Σ_i q_i
-− 2 ⟨R, Σ_i p_i q_iᵀ⟩ + (terms without S): one (N·K, 12) x (12, S) product (60x faster than
-``symmetric_distance`` for 64 symmetries).
+At each evaluation we keep the copy whose corners are nearest (CosyPose's S* criterion: Labbé et
+al., ECCV 2020; ``eprogdr.geometry.nearest_symmetry``) to the current object pose seen from the
+current camera; this is a max-mixture over the symmetric copies. Whitening follows:
+r = R η = (R Ad_S) ξ'.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from eprogdr.geometry import adjoint, invert_pose
-
-
-def nearest_symmetry(M: np.ndarray, symmetries: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """argmin_S Σ_i ‖M S p_i − p_i‖². M: (..., 4, 4); symmetries: (S, 4, 4); corners: (P, 3) -> (...,)."""
-    q = np.einsum("sij,pj->spi", symmetries[:, :3, :3], corners) + symmetries[:, None, :3, 3]  # (S, P, 3)
-    c = np.einsum("spi,spi->s", q, q)
-    Q = q.sum(axis=1)  # (S, 3)
-    P = np.einsum("pi,spj->sij", corners, q)  # Σ_i p_i q_iᵀ: (S, 3, 3)
-    R, t = M[..., :3, :3], M[..., :3, 3]
-    u = (np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]  # Rᵀt, so tᵀR Q = uᵀQ
-    feats = np.concatenate([u, R.reshape(R.shape[:-2] + (9,))], axis=-1)  # (..., 12)
-    W = np.concatenate([2.0 * Q.T, -2.0 * P.reshape(-1, 9).T], axis=0)  # (12, S)
-    return np.argmin(feats @ W + c, axis=-1)
+from eprogdr.geometry import adjoint, invert_pose, nearest_symmetry
 
 
 def align_to_symmetry(
