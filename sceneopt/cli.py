@@ -18,6 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
+from sceneopt.methods import METHODS, check_method
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -27,7 +28,6 @@ app = typer.Typer(
 _err = Console(stderr=True)
 _out = Console()
 
-METHODS = ("max-sum", "max", "hybrid", "robust-gaussian")
 
 
 def _scene_ids(text: str | None) -> list[int] | None:
@@ -63,7 +63,7 @@ def optimize(
     out: Path = typer.Option(..., "--out", help="Output folder (scene.json, results.csv, scene.rrd)."),
     split: str = typer.Option("test", "--split"),
     cameras: str = typer.Option("known", "--cameras", help="known | unknown"),
-    method: str = typer.Option("max-sum", "--method", help="max-sum | max | hybrid | robust-gaussian"),
+    method: str = typer.Option("max-sum", "--method", help=" | ".join(METHODS)),
     scene_ids: str | None = typer.Option(None, "--scene-ids", help="Only these scenes, e.g. 1,2."),
     camera_prior_deg: float | None = typer.Option(
         None, "--camera-prior-deg", help="Known cameras as priors with this rotation std (degrees)."
@@ -134,8 +134,7 @@ def _optimize(
 
     if cameras not in CAMERA_MODES:
         raise InputError(f"expected one of {list(CAMERA_MODES)}, got {cameras!r}", field="--cameras")
-    if method not in METHODS:
-        raise InputError(f"expected one of {list(METHODS)}, got {method!r}", field="--method")
+    method = check_method(method, field="--method")
     if (prior_deg is None) != (prior_m is None):
         raise InputError(
             "give both --camera-prior-deg and --camera-prior-m, or neither", field="--camera-prior"

@@ -24,6 +24,7 @@ from sceneopt.frontend.problems import CameraPrior, SceneReport, build_problems,
 from sceneopt.frontend.reassociation import detection_mahalanobis, reassociate
 from sceneopt.frontend.support import SupportPolicy, apply_support_policy
 from sceneopt.frontend.validation import DatasetLike, validate_detections
+from sceneopt.methods import Method, check_method
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate
 
@@ -76,7 +77,7 @@ class SolvedScene:
 def optimize_scenes(
     problems: Sequence[SceneProblem],
     reports: Sequence[SceneReport],
-    method: str = "max-sum",
+    method: Method = "max-sum",
     solver_options: Any = None,
     options: PipelineOptions | None = None,
     progress: Callable[[SolvedScene], None] | None = None,
@@ -89,6 +90,7 @@ def optimize_scenes(
     # Imported here: the solver pulls in gtsam, which the front-end and the simulator do not need.
     from sceneopt.graph.solver import solve_scene
 
+    method = check_method(method)  # before any scene is solved
     options = options or PipelineOptions()
     out = []
     for problem, report in zip(problems, reports, strict=True):

@@ -66,7 +66,7 @@ def test_unknown_cameras_are_initialised_from_known_objects():
 
 
 def test_incremental_rejects_hybrid_and_bad_views():
-    with pytest.raises(InputError, match="method: incremental solving supports"):
+    with pytest.raises(InputError, match="method: incremental solving does not take .hybrid."):
         IncrementalScene(method="hybrid")
     scene = toy_scene(3, 1, 1, cameras="unknown")
     p = scene.problem

@@ -125,8 +125,3 @@ def test_batched_residuals_equal_per_factor_evaluation():
         assert np.all(out.responsibilities[n, mix.num_components :] == 0)
     assert out.residual[0, 6] == 0.0  # K = 1: ρ = 0
 
-
-def test_unknown_mixture_kind_is_rejected():
-    mix = _mixture(np.random.default_rng(0))
-    with pytest.raises(ValueError, match="max-sum"):
-        mixture_custom_factor("sum", mix, O, C)

@@ -249,7 +249,7 @@ def test_hybrid_refuses_too_many_joint_modes():
 
 def test_bad_method_options_and_references_are_rejected():
     prob = toy_scene(3, 2, 1, cameras="unknown").problem
-    with pytest.raises(InputError, match="method: unknown method 'sum'"):
+    with pytest.raises(InputError, match=r"method: expected one of \['max-sum', 'max', .*got 'sum'"):
         solve_scene(prob, "sum")
     with pytest.raises(InputError, match="backend"):
         SceneSolverOptions(backend="cuda")

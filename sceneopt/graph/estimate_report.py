@@ -5,11 +5,13 @@ iSAM2, or ``levenberg_marquardt.SchurMarginals``: anything with ``marginalCovari
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
 from sceneopt.graph.factors.mixture_math import MixtureResidual
+from sceneopt.methods import Method
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
 
@@ -55,38 +57,76 @@ def snapshot(
     )
 
 
+@dataclass(frozen=True, eq=False)
+class SceneStructure:
+    """What the solve was about: its scene, method, objects (index -> obj_id) and view groups."""
+
+    scene_id: int
+    method: Method
+    object_ids: Mapping[int, int]
+    group_of_view: Mapping[int, int]
+    view_groups: tuple[tuple[int, ...], ...]
+    skipped_views: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class SolvedPoses:
+    """Poses at the solution (object index / view id -> (4, 4)) and their marginal covariances
+    (None where unavailable); ``fixed_cams`` get no covariance."""
+
+    objs: Mapping[int, np.ndarray]
+    cams: Mapping[int, np.ndarray]
+    fixed_cams: frozenset[int] = frozenset()
+    obj_covs: Mapping[int, np.ndarray | None] = field(default_factory=dict)
+    cam_covs: Mapping[int, np.ndarray | None] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DetectionRow:
+    """One evaluated detection: its id, view, object index, detector score, number of
+    components and whether the last one is the outlier component."""
+
+    det_index: int
+    view_id: int
+    object_index: int
+    score: float
+    num_components: int
+    has_outlier: bool
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionPosteriors:
+    """rows in the order of ``mixture`` (posteriors at the solution); ``selected``: the chosen
+    component per row (default: the active one, k*)."""
+
+    rows: Sequence[DetectionRow] = ()
+    mixture: MixtureResidual | None = None
+    selected: Sequence[int] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SolveTrace:
+    history: Sequence[SolverStep]
+    final_error: float
+    notes: Sequence[str] = ()
+
+
 def build_estimate(
-    *,
-    scene_id: int,
-    method: str,
-    object_ids: Mapping[int, int],
-    objs: Mapping[int, np.ndarray],
-    cams: Mapping[int, np.ndarray],
-    fixed_cams: set[int],
-    rows: Sequence[tuple[int, int, int, float, int, bool]],
-    mixture: MixtureResidual | None,
-    selected: Sequence[int] | None,
-    obj_covs: Mapping[int, np.ndarray | None],
-    cam_covs: Mapping[int, np.ndarray | None],
-    group_of_view: Mapping[int, int],
-    view_groups: tuple[tuple[int, ...], ...],
-    skipped_views: tuple[int, ...],
-    history: Sequence[SolverStep],
-    final_error: float,
-    notes: Sequence[str] = (),
+    structure: SceneStructure, poses: SolvedPoses, detections: DetectionPosteriors, trace: SolveTrace
 ) -> SceneEstimate:
-    """rows: (detection index, view id, object index, score, number of components, has an outlier
-    component) per evaluated detection, in the order of
-    ``mixture`` (posteriors at the solution); ``selected``: chosen component per row (default k*)."""
+    """The typed :class:`SceneEstimate` of one solve."""
+    objs, cams = poses.objs, poses.cams
     support: dict[int, list[DetectionSupport]] = {o: [] for o in objs}
     det_scores: dict[int, list[tuple[float, float]]] = {o: [] for o in objs}
-    for n, (det_index, view_id, o, score, n_comp, has_outlier) in enumerate(rows):
-        post = mixture.responsibilities[n, :n_comp]
+    mixture, selected = detections.mixture, detections.selected
+    for n, row in enumerate(detections.rows):
+        post = mixture.responsibilities[n, : row.num_components]
         k = int(selected[n]) if selected is not None else int(mixture.active[n])
-        support[o].append(
-            DetectionSupport(det_index, view_id, tuple(float(p) for p in post), selected_component=k)
+        support[row.object_index].append(
+            DetectionSupport(row.det_index, row.view_id, tuple(float(p) for p in post), selected_component=k)
         )
-        det_scores[o].append((score, float(post[-1]) if has_outlier else 0.0))
+        det_scores[row.object_index].append((row.score, float(post[-1]) if row.has_outlier else 0.0))
+    group_of_view = structure.group_of_view
     objects = []
     for o in sorted(objs):
         views = [s.view_id for s in support[o]]
@@ -94,9 +134,9 @@ def build_estimate(
         objects.append(
             ObjectEstimate(
                 object_index=o,
-                obj_id=int(object_ids[o]),
+                obj_id=int(structure.object_ids[o]),
                 T_world_obj=np.array(objs[o]),
-                covariance=obj_covs.get(o),
+                covariance=poses.obj_covs.get(o),
                 score=object_score(sc, out),
                 support=tuple(support[o]),
                 view_group=group_of_view.get(views[0], 0) if views else 0,
@@ -106,19 +146,19 @@ def build_estimate(
         CameraEstimate(
             view_id=v,
             T_world_cam=np.array(cams[v]),
-            covariance=None if v in fixed_cams else cam_covs.get(v),
+            covariance=None if v in poses.fixed_cams else poses.cam_covs.get(v),
             view_group=group_of_view.get(v, 0),
         )
         for v in sorted(cams)
     )
     return SceneEstimate(
-        scene_id=scene_id,
-        method=method,
+        scene_id=structure.scene_id,
+        method=structure.method,
         objects=tuple(objects),
         cameras=cameras,
-        view_groups=view_groups,
-        skipped_views=skipped_views,
-        history=tuple(history),
-        final_error=float(final_error),
-        notes=tuple(notes),
+        view_groups=structure.view_groups,
+        skipped_views=structure.skipped_views,
+        history=tuple(trace.history),
+        final_error=float(trace.final_error),
+        notes=tuple(trace.notes),
     )

@@ -20,7 +20,16 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
-from sceneopt.graph.estimate_report import build_estimate, marginal_covariances, snapshot
+from sceneopt.graph.estimate_report import (
+    DetectionPosteriors,
+    DetectionRow,
+    SceneStructure,
+    SolvedPoses,
+    SolveTrace,
+    build_estimate,
+    marginal_covariances,
+    snapshot,
+)
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
 from sceneopt.graph.factors.mixture_model import (
     DetectionMixture,
@@ -31,10 +40,9 @@ from sceneopt.graph.factors.mixture_model import (
 from sceneopt.graph.factors.robust_gaussian import robust_gaussian_factor, top_component
 from sceneopt.graph.layout import aligned_mixture, camera_key, object_key
 from sceneopt.graph.mixture_terms import build_terms, evaluate_terms
+from sceneopt.methods import INCREMENTAL_METHODS, Method, check_method
 from sceneopt.problem import Detection, ObjectHypothesis, SceneProblem, View
 from sceneopt.scene import SceneEstimate, SolverStep
-
-INCREMENTAL_METHODS = ("max-sum", "max", "robust-gaussian")
 
 
 @dataclass(frozen=True)
@@ -66,19 +74,19 @@ class IncrementalScene:
     def __init__(
         self,
         scene_id: int = 0,
-        method: str = "max-sum",
+        method: Method = "max-sum",
         symmetries: Mapping[int, np.ndarray] | None = None,
         corners: Mapping[int, np.ndarray] | None = None,
         options: IncrementalOptions | None = None,
     ):
-        if method not in INCREMENTAL_METHODS:
+        if method == "hybrid":
             raise InputError(
-                f"incremental solving supports {INCREMENTAL_METHODS}, got {method!r} (the exact "
-                "hybrid solver needs all views at once: use solve_scene)",
+                "incremental solving does not take 'hybrid' (the exact hybrid solver needs all views "
+                "at once: use solve_scene)",
                 field="method",
             )
         self.scene_id = int(scene_id)
-        self.method = method
+        self.method = check_method(method, INCREMENTAL_METHODS)
         self.symmetries = dict(symmetries or {})
         self.corners = dict(corners or {})
         self.options = options or IncrementalOptions()
@@ -281,24 +289,24 @@ class IncrementalScene:
             covs, notes = marginal_covariances(lambda: _IsamMarginals(self._isam), keys)
         selected = [top_component(m) for _, m, _ in self._rows] if self.method == "robust-gaussian" else None
         rows = [
-            (d.index, d.view_id, o, d.score, m.num_components, d.outlier_weight > 0) for d, m, o in self._rows
+            DetectionRow(d.index, d.view_id, o, d.score, m.num_components, d.outlier_weight > 0)
+            for d, m, o in self._rows
         ]
         return build_estimate(
-            scene_id=self.scene_id,
-            method=self.method,
-            object_ids=dict(self._objects),
-            objs=objs,
-            cams=cams,
-            fixed_cams=set(self._cam_fixed),
-            rows=rows,
-            mixture=post,
-            selected=selected,
-            obj_covs={o: covs.get(object_key(o)) for o in objs},
-            cam_covs={c: covs.get(camera_key(c)) for c in var_cams},
-            group_of_view=dict.fromkeys(self._views, 0),
-            view_groups=(tuple(self._views),),
-            skipped_views=(),
-            history=self._history,
-            final_error=error,
-            notes=notes,
+            SceneStructure(
+                scene_id=self.scene_id,
+                method=self.method,
+                object_ids=dict(self._objects),
+                group_of_view=dict.fromkeys(self._views, 0),
+                view_groups=(tuple(self._views),),
+            ),
+            SolvedPoses(
+                objs=objs,
+                cams=cams,
+                fixed_cams=frozenset(self._cam_fixed),
+                obj_covs={o: covs.get(object_key(o)) for o in objs},
+                cam_covs={c: covs.get(camera_key(c)) for c in var_cams},
+            ),
+            DetectionPosteriors(rows, post, selected),
+            SolveTrace(self._history, error, notes),
         )

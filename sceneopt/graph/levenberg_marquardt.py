@@ -27,27 +27,28 @@ _DENSE_COUPLING = 4_000_000
 
 @dataclass(frozen=True)
 class LMSettings:
-    """Stopping and damping rules. lambda_initial: damping in units of the initial median
-    diagonal entry of H (not gtsam's absolute λ); lambda_factor: first growth factor after a
-    rejected step (Nielsen's ν, doubled on each further rejection); lambda_decrease: the
+    """Stopping and damping rules ("lambda" in this package names gtsam's absolute λ only,
+    ``SceneSolverOptions.gtsam_lambda_initial``). damping_initial: damping in units of the initial
+    median diagonal entry of H (not gtsam's absolute λ); damping_factor: first growth factor after a
+    rejected step (Nielsen's ν, doubled on each further rejection); damping_decrease: the
     largest shrink after a good step (Nielsen's is 1/3; the damped weak gauge mode of a
     many-camera scene converges at μ/(λ_min(H) + μ) per iteration, so λ must fall fast once the
     first, damped steps are in); tolerances as gtsam's
     (relative_tolerance is relative to the total error, so it scales with the number of factors)."""
 
     max_iterations: int = 100
-    lambda_initial: float = 1e-2
-    lambda_factor: float = 2.0
-    lambda_decrease: float = 0.1
-    lambda_min: float = 1e-12
-    lambda_max: float = 1e10
+    damping_initial: float = 1e-2
+    damping_factor: float = 2.0
+    damping_decrease: float = 0.1
+    damping_min: float = 1e-12
+    damping_max: float = 1e10
     relative_tolerance: float = 1e-10
     absolute_tolerance: float = 1e-12
     step_tolerance: float = 1e-10
 
 
 @dataclass(frozen=True, eq=False)
-class LMResult:
+class SceneLMResult:
     """poses: (M, 4, 4) at the solution."""
 
     poses: np.ndarray
@@ -208,7 +209,7 @@ def levenberg_marquardt(
     error: Callable[[np.ndarray], float],
     settings: LMSettings,
     on_iteration: Callable[[int, np.ndarray, float], None] | None = None,
-) -> LMResult:
+) -> SceneLMResult:
     """poses: (M, 4, 4) initial values (cameras then objects, as in the system). ``linearize(X)``
     -> (error, system) with error(X·Exp(δ)) ≈ error + gᵀδ + ½δᵀHδ; ``error(X)`` -> float.
 
@@ -218,24 +219,24 @@ def levenberg_marquardt(
     Gauss–Newton; the undamped first step (gtsam's absolute λ = 1e-5, negligible next to H's
     ~1e5–1e6 entries) threw such cameras 10–20° into the outliers' basin, where the solve then
     converged slowly to a wrong minimum. A step is accepted when the error does not grow; λ then
-    shrinks by max(lambda_decrease, 1 − (2ϱ − 1)³) with ϱ = actual / predicted decrease, and
+    shrinks by max(damping_decrease, 1 − (2ϱ − 1)³) with ϱ = actual / predicted decrease, and
     grows by ν = 2, 4, 8, … after each rejection."""
     X = np.array(poses, dtype=np.float64)
     m = X.shape[0]
     err, system = linearize(X)
     if m == 0:
-        return LMResult(X, err, 0)
+        return SceneLMResult(X, err, 0)
     # λ is in units of the initial median diagonal of H, held fixed so that the damping stays an
     # isotropic trust region in (radian, metre) tangent units for the whole solve.
     scale = damping_scale(system)
-    lam = settings.lambda_initial
+    lam = settings.damping_initial
     it = 0
     while it < settings.max_iterations:
         accepted = False
         first = True
-        nu = settings.lambda_factor
+        nu = settings.damping_factor
         g = np.concatenate([system.ga, system.gb]).ravel()
-        while lam <= settings.lambda_max:
+        while lam <= settings.damping_max:
             d = _solve(system, lam * scale)
             if d is not None:
                 D = d.reshape(m, 6)
@@ -253,8 +254,8 @@ def levenberg_marquardt(
                     dv = d.ravel()
                     predicted = 0.5 * float(dv @ (lam * scale * dv - g))
                     gain = (err - err_new) / predicted if predicted > 0 else 0.0
-                    shrink = max(settings.lambda_decrease, 1.0 - (2.0 * gain - 1.0) ** 3)
-                    lam = max(lam * shrink, settings.lambda_min)
+                    shrink = max(settings.damping_decrease, 1.0 - (2.0 * gain - 1.0) ** 3)
+                    lam = max(lam * shrink, settings.damping_min)
                     break
             lam *= nu
             nu *= 2.0
@@ -273,4 +274,4 @@ def levenberg_marquardt(
             on_iteration(it, X, err)
         if converged:
             break
-    return LMResult(X, err, it)
+    return SceneLMResult(X, err, it)

@@ -15,6 +15,7 @@ import numpy as np
 from sceneopt.graph.factors.mixture_math import MixtureResidual, between_errors, mixture_residual, whiten
 from sceneopt.graph.factors.mixture_model import DetectionMixture, MixtureBatch, stack_mixtures
 from sceneopt.graph.factors.symmetry_alignment import align_to_symmetry
+from sceneopt.methods import MixtureMethod
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,7 +76,7 @@ def build_terms(
 
 
 def evaluate_terms(
-    terms: MixtureTerms, cams: np.ndarray, objs: np.ndarray, kind: str, jacobians: bool
+    terms: MixtureTerms, cams: np.ndarray, objs: np.ndarray, method: MixtureMethod, jacobians: bool
 ) -> MixtureResidual:
     """cams: (Vc, 4, 4) camera variables; objs: (O, 4, 4). Jacobian columns: [camera 6 | object 6]
     (camera columns are zero for fixed cameras)."""
@@ -95,4 +96,4 @@ def evaluate_terms(
     if jacobians:
         H_cam = np.where(var[:, None, None, None], H_cam, 0.0)
         J = R @ np.concatenate([H_cam, H_obj], axis=-1)
-    return mixture_residual(r, terms.batch.log_c, terms.batch.valid, kind, J)
+    return mixture_residual(r, terms.batch.log_c, terms.batch.valid, method, J)

@@ -18,7 +18,16 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose, se3_log, se3_right_jacobian_inverse
-from sceneopt.graph.estimate_report import build_estimate, marginal_covariances, snapshot
+from sceneopt.graph.estimate_report import (
+    DetectionPosteriors,
+    DetectionRow,
+    SceneStructure,
+    SolvedPoses,
+    SolveTrace,
+    build_estimate,
+    marginal_covariances,
+    snapshot,
+)
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
 from sceneopt.graph.factors.hybrid import hybrid_object_modes
 from sceneopt.graph.factors.robust_gaussian import component_factor, robust_gaussian_factor, top_component
@@ -30,10 +39,10 @@ from sceneopt.graph.levenberg_marquardt import (
     levenberg_marquardt,
 )
 from sceneopt.graph.mixture_terms import MixtureTerms, build_terms, evaluate_terms
+from sceneopt.methods import Method, MixtureMethod, check_method
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate, SolverStep
 
-METHODS = ("max-sum", "max", "hybrid", "robust-gaussian")
 BACKENDS = ("vectorized", "gtsam")
 
 
@@ -41,8 +50,8 @@ BACKENDS = ("vectorized", "gtsam")
 class SceneSolverOptions:
     """backend: "vectorized" or "gtsam" (max-sum/max; robust-gaussian and the hybrid refinement
     always use gtsam's native factors). LM: gtsam's defaults with tight tolerances so noise-free
-    problems converge to 1e-9; lambda_initial/lambda_factor are gtsam's absolute λ·I damping
-    (gtsam backend and the hybrid refinement). damping_initial: the vectorized LM's initial λ
+    problems converge to 1e-9; gtsam_lambda_initial/gtsam_lambda_factor are gtsam's absolute λ·I
+    damping (gtsam backend and the hybrid refinement). damping_initial: the vectorized LM's initial λ
     in units of the median diagonal entry of the Gauss–Newton H (Nielsen's gain-ratio update; see
     ``levenberg_marquardt``). cauchy_k: Cauchy width in whitened units (robust-gaussian).
     max_hybrid_modes: largest Π_d K_d per object the exact hybrid solver accepts (the spec
@@ -53,8 +62,8 @@ class SceneSolverOptions:
 
     backend: str = "vectorized"
     max_iterations: int = 100
-    lambda_initial: float = 1e-5
-    lambda_factor: float = 10.0
+    gtsam_lambda_initial: float = 1e-5
+    gtsam_lambda_factor: float = 10.0
     relative_tolerance: float = 1e-10
     absolute_tolerance: float = 1e-12
     step_tolerance: float = 1e-10
@@ -81,7 +90,7 @@ class SceneSolverOptions:
     def lm(self) -> LMSettings:
         return LMSettings(
             max_iterations=self.max_iterations,
-            lambda_initial=self.damping_initial,
+            damping_initial=self.damping_initial,
             relative_tolerance=self.relative_tolerance,
             absolute_tolerance=self.absolute_tolerance,
             step_tolerance=self.step_tolerance,
@@ -164,7 +173,7 @@ def _prior_terms(layout: SceneLayout, state: _State, X: np.ndarray, jacobians: b
 def _solve_vectorized(
     layout: SceneLayout,
     state: _State,
-    kind: str,
+    method: MixtureMethod,
     options: SceneSolverOptions,
     history: list[SolverStep],
     terms: MixtureTerms,
@@ -173,11 +182,11 @@ def _solve_vectorized(
     n_obj = len(state.obj_ids)
 
     def error(X: np.ndarray) -> float:
-        res = evaluate_terms(terms, X[:nc], X[nc:], kind, jacobians=False)
+        res = evaluate_terms(terms, X[:nc], X[nc:], method, jacobians=False)
         return float(res.error.sum() + sum(0.5 * r @ r for _, r, _ in _prior_terms(layout, state, X, False)))
 
     def linearize(X: np.ndarray):
-        res = evaluate_terms(terms, X[:nc], X[nc:], kind, jacobians=True)
+        res = evaluate_terms(terms, X[:nc], X[nc:], method, jacobians=True)
         priors = _prior_terms(layout, state, X, True)
         system = bipartite_system(
             nc,
@@ -206,7 +215,7 @@ def _solve_vectorized(
         _, system = linearize(X)
         if isinstance(system.W, np.ndarray):
             return SchurMarginals(system, state.keys)
-        res = evaluate_terms(terms, X[:nc], X[nc:], kind, jacobians=True)
+        res = evaluate_terms(terms, X[:nc], X[nc:], method, jacobians=True)
         keys = state.keys
         unit7, unit6 = gtsam.noiseModel.Unit.Create(7), gtsam.noiseModel.Unit.Create(6)
         graph = gtsam.GaussianFactorGraph()
@@ -230,7 +239,11 @@ def _solve_vectorized(
 
 
 def _nonlinear_graph(
-    layout: SceneLayout, state: _State, method: str, options: SceneSolverOptions, modes: dict[int, int] | None
+    layout: SceneLayout,
+    state: _State,
+    method: Method,
+    options: SceneSolverOptions,
+    modes: dict[int, int] | None,
 ) -> gtsam.NonlinearFactorGraph:
     p = layout.problem
     graph = gtsam.NonlinearFactorGraph()
@@ -265,7 +278,7 @@ def _nonlinear_graph(
 def _solve_gtsam(
     layout: SceneLayout,
     state: _State,
-    method: str,
+    method: Method,
     options: SceneSolverOptions,
     history: list[SolverStep],
     modes: dict[int, int] | None = None,
@@ -273,8 +286,8 @@ def _solve_gtsam(
     graph = _nonlinear_graph(layout, state, method, options, modes)
     values = state.values()
     params = gtsam.LevenbergMarquardtParams()
-    params.setlambdaInitial(options.lambda_initial)
-    params.setlambdaFactor(options.lambda_factor)
+    params.setlambdaInitial(options.gtsam_lambda_initial)
+    params.setlambdaFactor(options.gtsam_lambda_factor)
     params.setMaxIterations(options.max_iterations)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     err = optimizer.error()
@@ -322,12 +335,11 @@ def _hybrid_modes(layout: SceneLayout, state: _State, options: SceneSolverOption
 
 
 def solve_scene(
-    problem: SceneProblem, method: str = "max-sum", options: SceneSolverOptions | None = None
+    problem: SceneProblem, method: Method = "max-sum", options: SceneSolverOptions | None = None
 ) -> SceneEstimate:
     """Optimize every camera and object of ``problem`` jointly; see the module docstring."""
     opt = options or SceneSolverOptions()
-    if method not in METHODS:
-        raise InputError(f"unknown method {method!r}; expected one of {METHODS}", field="method")
+    method = check_method(method)
     layout = build_layout(problem)
     objs = {o: np.asarray(obj.T_world_obj_init, dtype=np.float64) for o, obj in enumerate(problem.objects)}
     state = _State(layout, objs, layout.cam_init)
@@ -340,25 +352,21 @@ def solve_scene(
         return float(evaluate_terms(terms, X[:nc], X[nc:], "max-sum", False).error.sum())
 
     history.append(state.step(0, mixture_error() if layout.rows else 0.0))
+    structure = SceneStructure(
+        scene_id=problem.scene_id,
+        method=method,
+        object_ids={o: obj.obj_id for o, obj in enumerate(problem.objects)} if layout.rows else {},
+        group_of_view=layout.group_of_view,
+        view_groups=layout.view_groups,
+        skipped_views=layout.skipped_views,
+    )
+    fixed = frozenset(v for v in layout.cam_state if layout.camera_is_fixed(v))
     if not layout.rows:
         return build_estimate(
-            scene_id=problem.scene_id,
-            method=method,
-            object_ids={},
-            objs={},
-            cams=dict(state.cams),
-            fixed_cams={v for v in layout.cam_state if layout.camera_is_fixed(v)},
-            rows=[],
-            mixture=None,
-            selected=None,
-            obj_covs={},
-            cam_covs={},
-            group_of_view=layout.group_of_view,
-            view_groups=layout.view_groups,
-            skipped_views=layout.skipped_views,
-            history=history,
-            final_error=0.0,
-            notes=["no detection supports an object: nothing to optimize"],
+            structure,
+            SolvedPoses(objs={}, cams=dict(state.cams), fixed_cams=fixed),
+            DetectionPosteriors(),
+            SolveTrace(history, 0.0, ["no detection supports an object: nothing to optimize"]),
         )
     selected = None
     if method in ("max-sum", "max") and opt.backend == "vectorized":
@@ -392,9 +400,8 @@ def solve_scene(
     else:
         notes.append("covariances not computed (compute_covariances=False)")
     cams_out = {v: state.cams[v] for v in layout.cam_state}
-    fixed = {v for v in layout.cam_state if layout.camera_is_fixed(v)}
     rows = [
-        (
+        DetectionRow(
             r.detection.index,
             r.detection.view_id,
             r.object_index,
@@ -405,21 +412,14 @@ def solve_scene(
         for r in layout.rows
     ]
     return build_estimate(
-        scene_id=problem.scene_id,
-        method=method,
-        object_ids={o: obj.obj_id for o, obj in enumerate(problem.objects)},
-        objs=state.objs,
-        cams=cams_out,
-        fixed_cams=fixed,
-        rows=rows,
-        mixture=post,
-        selected=selected,
-        obj_covs={o: covs.get(object_key(o)) for o in state.obj_ids},
-        cam_covs={v: covs.get(camera_key(v)) for v in state.var_cams},
-        group_of_view=layout.group_of_view,
-        view_groups=layout.view_groups,
-        skipped_views=layout.skipped_views,
-        history=history,
-        final_error=final_error,
-        notes=notes,
+        structure,
+        SolvedPoses(
+            objs=state.objs,
+            cams=cams_out,
+            fixed_cams=fixed,
+            obj_covs={o: covs.get(object_key(o)) for o in state.obj_ids},
+            cam_covs={v: covs.get(camera_key(v)) for v in state.var_cams},
+        ),
+        DetectionPosteriors(rows, post, selected),
+        SolveTrace(history, final_error, notes),
     )

@@ -13,10 +13,11 @@ import numpy as np
 from sceneopt.graph.factors.mixture_math import between_errors, mixture_residual, whiten
 from sceneopt.graph.factors.mixture_model import DetectionMixture
 from sceneopt.graph.factors.symmetry_alignment import align_to_symmetry
+from sceneopt.methods import MixtureMethod
 
 
 def mixture_custom_factor(
-    kind: str,
+    method: MixtureMethod,
     mixture: DetectionMixture,
     obj_key: int,
     cam_key: int | None = None,
@@ -24,9 +25,10 @@ def mixture_custom_factor(
     symmetries: np.ndarray | None = None,
     corners: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
-    """kind: "max-sum" or "max". Either ``cam_key`` (camera variable) or ``T_world_cam`` (4, 4)
-    (fixed camera) must be given. With ``symmetries`` (S, 4, 4) and ``corners`` (P, 3) every
-    evaluation uses the symmetry copy of each component nearest the current estimate."""
+    """method: "max-sum" or "max" (checked by the caller). Either ``cam_key`` (camera variable)
+    or ``T_world_cam`` (4, 4) (fixed camera) must be given. With ``symmetries`` (S, 4, 4) and
+    ``corners`` (P, 3) every evaluation uses the symmetry copy of each component nearest the
+    current estimate."""
     if (cam_key is None) == (T_world_cam is None):
         raise ValueError("give exactly one of cam_key (camera variable) or T_world_cam (fixed camera)")
     Z = mixture.Z[None]
@@ -38,8 +40,6 @@ def mixture_custom_factor(
     if symmetries is not None and corners is not None and np.asarray(symmetries).shape[0] > 1:
         sym = np.asarray(symmetries, dtype=np.float64)
         pts = np.asarray(corners, dtype=np.float64)
-    if kind not in ("max-sum", "max"):
-        raise ValueError(f"mixture kind must be 'max-sum' or 'max', got {kind!r}")
 
     def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
         keys = this.keys()
@@ -55,12 +55,12 @@ def mixture_custom_factor(
         e, H_cam, H_obj = between_errors(T_wc, T_wo, Zc, jacobians=H is not None)
         r = whiten(e, Rc)
         if H is None:
-            return mixture_residual(r, log_c, valid, kind).residual[0]
+            return mixture_residual(r, log_c, valid, method).residual[0]
         if fixed is None:
             J = np.einsum("nkij,nkjp->nkip", Rc, np.concatenate([H_cam, H_obj], axis=-1))
         else:
             J = np.einsum("nkij,nkjp->nkip", Rc, H_obj)
-        out = mixture_residual(r, log_c, valid, kind, J)
+        out = mixture_residual(r, log_c, valid, method, J)
         jac = out.jacobian[0]
         if fixed is None:
             H[0] = np.ascontiguousarray(jac[:, :6])

@@ -22,9 +22,9 @@ import numpy as np
 from scipy.special import logsumexp
 
 from eprogdr.geometry import adjoint, invert_pose, se3_log, se3_right_jacobian_inverse
+from sceneopt.methods import MixtureMethod
 
 DAMPING_D = 10.0
-KINDS = ("max-sum", "max")
 
 
 def between_errors(
@@ -59,20 +59,19 @@ class MixtureResidual:
     active: np.ndarray
 
 
-def _check_kind(kind: str) -> None:
-    if kind not in KINDS:
-        raise ValueError(f"mixture kind must be one of {KINDS}, got {kind!r}")
-
-
 def mixture_residual(
-    r: np.ndarray, log_c: np.ndarray, valid: np.ndarray, kind: str = "max-sum", J: np.ndarray | None = None
+    r: np.ndarray,
+    log_c: np.ndarray,
+    valid: np.ndarray,
+    method: MixtureMethod = "max-sum",
+    J: np.ndarray | None = None,
 ) -> MixtureResidual:
     """Mixture residuals of N detections.
 
     r: (N, K, 6) whitened component residuals; log_c: (N, K) log scales (−inf on padding);
-    valid: (N, K) bool; J: (N, K, 6, P) Jacobians of r (optional).
+    valid: (N, K) bool; J: (N, K, 6, P) Jacobians of r (optional); ``method`` is checked by the
+    entry points (``sceneopt.methods``).
     """
-    _check_kind(kind)
     n = r.shape[0]
     s = np.einsum("nki,nki->nk", r, r)
     a = np.where(valid, log_c - 0.5 * s, -np.inf)  # (N, K) log summands
@@ -83,7 +82,7 @@ def mixture_residual(
     log_resp = a - logsumexp(a, axis=1, keepdims=True)
     resp = np.where(valid, np.exp(log_resp), 0.0)
     logc_max = np.max(np.where(valid, log_c, -np.inf), axis=1)
-    if kind == "max-sum":
+    if method == "max-sum":
         n_valid = valid.sum(axis=1)
         log_gamma_d = np.logaddexp(np.log(n_valid) + logc_max, np.log(DAMPING_D))
         log_sum = logsumexp(a, axis=1) + 0.5 * s_star
@@ -101,7 +100,7 @@ def mixture_residual(
         jac = np.zeros((n, 7, p))
         J_star = J[rows, active]  # (N, 6, P)
         jac[:, :6] = J_star
-        if kind == "max-sum":
+        if method == "max-sum":
             g = np.einsum("nki,nkip->nkp", r, J)  # r_kᵀ J_k: (N, K, P)
             g_star = np.einsum("ni,nip->np", r_star, J_star)
             num = g_star - np.einsum("nk,nkp->np", resp, g)
