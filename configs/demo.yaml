@@ -5,7 +5,7 @@
 network: {backbone: convnext_atto, input_res: 128, output_res: 32, head_channels: 128, pnp_channels: 128}
 phase1:
   batch_size: 32
-  max_steps: 1200
+  max_steps: 1000
   optim: {warmup_steps: 100}
   val_every: 100
   patience: 4
@@ -13,7 +13,7 @@ phase1:
   log_every: 10
 phase2:
   batch_size: 32
-  max_steps: 400
+  max_steps: 300
   optim: {warmup_steps: 40}
   val_every: 50
   patience: 4

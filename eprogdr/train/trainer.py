@@ -302,8 +302,12 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     set_trainable(model, phase)
     epro = EProPnP(EProPnPOptions()).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
+    # Ranger as in GDRNPP (RAdam + Lookahead α 0.5, k 6, betas (0.95, 0.999), eps 1e-5) with *decoupled*
+    # weight decay, and none on norms, biases and ConvNeXt's layer scales (timm's 1-D parameter groups):
+    # coupled L2 at 0.01 drove every layer scale of a from-scratch ConvNeXt to 0, turning its blocks off.
     optimizer = timm.optim.create_optimizer_v2(
-        params, "lookahead_radam", lr=pcfg.optim.lr, weight_decay=pcfg.optim.weight_decay
+        model, "lookahead_radamw", lr=pcfg.optim.lr, weight_decay=pcfg.optim.weight_decay,
+        betas=(0.95, 0.999), eps=1e-5,
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, pcfg.max_steps, pcfg.optim)
