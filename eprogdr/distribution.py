@@ -1,7 +1,7 @@
 """The pose distribution: the contract between ``eprogdr`` and ``sceneopt``.
 
 One :class:`PoseDistribution` per detection (one object instance in one image), valid by
-construction; many of them go to one ``.npz`` distribution file (``conventions.md``).
+construction; many of them go to one ``.npz`` distribution file (``docs/conventions.md``).
 """
 
 from __future__ import annotations

@@ -179,7 +179,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
 
 def se3_left_jacobian(xi: np.ndarray) -> np.ndarray:
     """Left Jacobian J_l(ξ): (..., 6, 6) of ξ: (..., 6), [ω, v] ordering (Barfoot's Q block:
-    T. D. Barfoot, *State Estimation for Robotics*, Cambridge University Press 2017, §7.1.5)."""
+    T. D. Barfoot, *State Estimation for Robotics*, Cambridge University Press 2017)."""
     xi = np.asarray(xi, dtype=np.float64)
     w, v = xi[..., :3], xi[..., 3:]
     a, b, q2, q3 = (x[..., None, None] for x in _coefficients(np.linalg.norm(w, axis=-1)))

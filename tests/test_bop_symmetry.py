@@ -1,4 +1,5 @@
-"""Symmetry expansion (bop.md "Symmetry expansion") on hand cases and against a loop transcription."""
+"""Symmetry expansion (the bop_toolkit's get_symmetry_transformations) on hand cases and against a loop
+transcription."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The BOP19 sanity references of bop.md §3 on the shared synthetic dataset (clutter, symmetries)."""
+"""BOP19 sanity references (ground truth scores AR = 1, ...) on the shared synthetic dataset (clutter,
+symmetries)."""
 
 from __future__ import annotations
 

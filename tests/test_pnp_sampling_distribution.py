@@ -1,5 +1,5 @@
 """pose_distribution: normalisation over SE(3), the Haar measure, consistency of samples/covariance,
-file round trip, HDR levels and calibration, the §5.1 weight correction, and degenerate input."""
+file round trip, HDR levels and calibration, the train/test weight correction, and degenerate input."""
 
 from __future__ import annotations
 
@@ -128,7 +128,8 @@ def test_hdr_levels_extremes_and_calibration():
     # 96 problems with Gaussian pixel noise and the matching weights 1/σ: the posterior is the exact
     # Bayesian posterior (flat prior, nearly linear model), so the true pose falls in the α-HDR with
     # frequency ≈ α. Binomial standard error with 96 problems ≤ 0.051: tolerance 0.16 (≈ 3 SE) still
-    # rejects a distribution √8 too broad (spec §5.1), for which ~all 50 % levels are < 0.5.
+    # rejects a distribution √8 too broad (no train/test weight correction), for which ~all 50 % levels are
+    # < 0.5.
     B = 96
     x3d, x2d, w2d, K, y_true = make_problem(B, 16, sigma=1.0, seed=24, dtype=torch.float32)
     dists = pose_distribution(x3d, x2d, w2d, K, 512, generator=torch.Generator().manual_seed(4))

@@ -1,4 +1,4 @@
-"""BOP format: dataset reader and writer, results CSV, detections JSON, symmetries (``bop.md``)."""
+"""BOP format: dataset reader and writer, results CSV, detections JSON, symmetries (``docs/bop.md``)."""
 
 from eprogdr.bop.dataset import (
     BopDataset,

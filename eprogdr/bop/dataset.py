@@ -1,4 +1,5 @@
-"""Lazy reader of a BOP dataset folder (``bop.md`` §1), in metres.
+"""Lazy reader of a BOP dataset folder (format of BOP (Hodaň et al., ECCV 2018; BOP Challenge 2020, Hodaň
+et al., ECCVW 2020); ``docs/bop.md``), in metres.
 
 Opening a dataset reads nothing. A scene's JSON files are parsed (and validated) the first
 time the scene is asked for and then cached; images are never read until one of the

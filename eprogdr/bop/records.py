@@ -1,8 +1,9 @@
-"""Typed records of a BOP dataset, in metres (``bop.md`` §1).
+"""Typed records of a BOP dataset, in metres (the BOP format: Hodaň et al., ECCV 2018; ``docs/bop.md``).
 
 The reader (``eprogdr.bop.dataset``) converts millimetres to metres when it builds these;
 nothing downstream sees millimetres. Records hold paths, not pixels: images are loaded on
-demand through :class:`ImageRecord`'s methods.
+demand by ``eprogdr.bop.dataset.load_rgb``/``load_depth``/``load_mask`` (a record) or
+``eprogdr.bop.images.read_*`` (a path).
 """
 
 from __future__ import annotations

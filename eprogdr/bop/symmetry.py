@@ -1,4 +1,5 @@
-"""Expansion of an object's BOP symmetries into a set of rigid transforms (``bop.md``, "Symmetry expansion").
+"""Expansion of an object's BOP symmetries into a set of rigid transforms (as the bop_toolkit's
+``misc.get_symmetry_transformations``; ``docs/bop.md``, "Symmetries").
 
 Follows the toolkit's ``misc.get_symmetry_transformations`` (current version, whose continuous
 samples start at angle 0 so the identity is included), vectorized, in metres:

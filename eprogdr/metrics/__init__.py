@@ -1,4 +1,5 @@
-"""BOP metrics (``bop.md`` §2-3): pose errors, VSD, BOP19 matching and AR, and dataset evaluation.
+"""BOP metrics (the BOP19 protocol: Hodaň et al., ECCVW 2020; ``docs/metrics.md``): pose errors, VSD, BOP19
+matching and AR, and dataset evaluation.
 
 Inside: metres, radians (``re`` in degrees as the toolkit); see ``docs/metrics.md``.
 """

@@ -1,4 +1,5 @@
-"""The BOP19 average recall (AR) and ADD(-S) recall from per-target errors (``bop.md`` §3, steps 3-5).
+"""The BOP19 average recall (AR) and ADD(-S) recall from per-target errors (bop_toolkit
+``eval_bop19_pose.py``; ``docs/metrics.md``).
 
 Input: for every target (image, object), the errors of its kept (top-n) estimates against every GT
 of that object in the image, already normalised (VSD is unit-free, MSSD and ADD(-S) ÷ diameter,

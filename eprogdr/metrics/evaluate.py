@@ -1,6 +1,6 @@
 """BOP19 evaluation of pose estimates on a BOP dataset split: AR (VSD, MSSD, MSPD) and ADD(-S) 0.1d.
 
-The pipeline of ``eval_bop19_pose.py`` (``bop.md`` §3) in one pass: for each target (image,
+The pipeline of ``eval_bop19_pose.py`` (``docs/metrics.md``) in one pass: for each target (image,
 object) keep the ``inst_count`` best-scored estimates, compute their errors against every GT of
 the object in the image once (with the early-outs of ``eval_calc_errors.py``), then score every
 threshold from those errors (:mod:`eprogdr.metrics.ar_score`). VSD is the slow part: it is only

@@ -1,4 +1,5 @@
-"""BOP19 selection and matching of estimates to ground truth (``bop.md`` §3, steps 1-3).
+"""BOP19 selection and matching of estimates to ground truth (bop_toolkit ``eval_calc_scores.py``;
+``docs/metrics.md``).
 
 Follows ``eval_calc_errors.py`` (top-n estimates per target), ``eval_calc_scores.py`` (valid GTs:
 the ``inst_count`` most visible GTs of each target object, with ``visib_gt_min = -1``) and

@@ -1,4 +1,5 @@
-"""Pose errors of the BOP toolkit (``bop.md`` §2), vectorized over vertices, estimates and symmetries.
+"""Pose errors of the BOP toolkit (bop_toolkit ``pose_error.py``; ``docs/metrics.md``), vectorized over
+vertices, estimates and symmetries.
 
 Hand-written rather than imported: the reference toolkit is not on PyPI and pins ``numpy<2``.
 Each function follows the toolkit's order of operations (``bop_toolkit_lib/pose_error.py``:

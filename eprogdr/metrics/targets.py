@@ -1,4 +1,5 @@
-"""BOP19 targets of a split and the valid GTs of an image (``bop.md`` §1 test targets, §3 step 2).
+"""BOP19 targets of a split and the valid GTs of an image (bop_toolkit ``eval_calc_errors.py``;
+``docs/metrics.md``).
 
 Targets come from ``test_targets_bop19.json`` for ``test*`` splits when the file exists; otherwise
 they are enumerated from the GT as ``scripts/enumerate_test_targets.py`` does. The valid GTs of a

@@ -1,4 +1,5 @@
-"""Visible Surface Discrepancy (VSD) with the "step" cost and "bop19" visibility (``bop.md`` §2).
+"""Visible Surface Discrepancy (VSD) with the "step" cost and "bop19" visibility (Hodaň et al., ECCVW 2016;
+BOP19; ``docs/metrics.md``).
 
 Hand-written after ``bop_toolkit_lib/pose_error.vsd`` and ``visibility.py`` (the toolkit is not
 installable next to numpy 2). Depth is rendered with :func:`eprogdr.render.render_depth` instead

@@ -1,6 +1,7 @@
 """Adaptive multiple importance sampling (AMIS) of the PnP posterior p(y | X) ∝ exp(−f(y)), batched over RoIs.
 
-EPro-PnP's Monte-Carlo scheme (spec ``eprogdr.md`` §1.7): the pose y = [t (3), q_wxyz (4)] lives on R³ × S³,
+EPro-PnP's Monte-Carlo scheme (EPro-PnP (Chen et al., CVPR 2022)): the pose y = [t (3), q_wxyz (4)] lives
+on R³ × S³,
 the proposal is a product of a multivariate Student-t (ν = 3) for t and an angular central Gaussian for q.
 
 - The first proposal comes from the mode y* and the Laplace covariance Σ (6x6, EPro-PnP's internal

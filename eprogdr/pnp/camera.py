@@ -1,6 +1,6 @@
 """Pinhole projection of object points under the pose vector ``y``, with EPro-PnP's z clamp,
 optional projection bounds, and the analytic Jacobian w.r.t. the local increment of
-``pose_vector.apply_increment`` (spec §1.3).
+``pose_vector.apply_increment`` (EPro-PnP (Chen et al., CVPR 2022)).
 
 Written by hand (not with autograd) because the solver needs the (2N × 6) Jacobian of every RoI at
 every iteration; the closed form is a few elementwise ops. The solver-facing functions work on

@@ -1,4 +1,5 @@
-"""EPro-PnP's adaptive half-Huber reprojection cost (spec §1.4, §6.8), its IRLS-weighted residuals
+"""EPro-PnP's adaptive half-Huber reprojection cost (EPro-PnP (Chen et al., CVPR 2022); ``docs/pnp.md``),
+its IRLS-weighted residuals
 and Jacobians for the solver, and a chunked evaluator for many candidate poses at once (AMIS).
 
     r_i = w_i ∘ (π(y; X_i) − x_i),   s_i = ‖r_i‖,   f(y) = Σ_i ρ_δ(s_i),

@@ -1,14 +1,15 @@
 """Pose distributions from 2D-3D correspondences: the mode (``solve_pnp``), AMIS samples, normalised
 importance weights and normalised log-densities, per RoI, as :class:`eprogdr.distribution.PoseDistribution`.
 
-Measures and normalisation (the contract of ``conventions.md``):
+Measures and normalisation (the contract of ``docs/conventions.md``):
 
 - AMIS works on y = [t, q] ∈ R³ × S³ and estimates Z = ∫_{R³×S³} exp(−f) dt dA(q), with dA the area
-  measure on S³ (total 2π²): log Ẑ = logsumexp_j(log v_j) − log K (the − log K of spec §5.2).
+  measure on S³ (total 2π²): log Ẑ = logsumexp_j(log v_j) − log K (K samples in all;
+  ``docs/pnp.md``).
 - ``log_density`` is w.r.t. the Haar measure μ on SO(3) times Lebesgue on R³ (t in metres, camera frame).
   **μ is normalised to total mass π²**: it is the push-forward of the area measure of S³ under q ↦ R(q),
   halved. Each rotation has two quaternions ±q with the same cost, so the density on SO(3) is twice the
-  density on S³ (spec §5.3):
+  density on S³:
 
       log p(R, t) = −f(y) − log Ẑ + log 2.
 
@@ -17,7 +18,8 @@ Measures and normalisation (the contract of ``conventions.md``):
   ``log_density − log 8`` (translation: d³v = d³t). The uniform distribution on SO(3) has density 1/π².
 - ``log_weights`` are the self-normalised AMIS weights log_softmax(log v) (logsumexp = 0).
 
-Train/test weight normalisation (spec §5.1): if w2D was normalised over ``n_train_points`` in training but
+Train/test weight normalisation (``docs/pnp.md``): if w2D was normalised over ``n_train_points`` in
+training but
 over the N points given here, the weights are multiplied by √(N / n_train_points) before solving and
 sampling; the cost then scales by N / n_train_points and the distribution has the width it was trained with.
 
@@ -106,7 +108,7 @@ class PosteriorSamples:
 
 
 def corrected_weights(w2d: torch.Tensor, n_train_points: int | None) -> torch.Tensor:
-    """w2d (B, N, 2) times √(N / n_train_points) (spec §5.1); unchanged when n_train_points is None."""
+    """w2d (B, N, 2) times √(N / n_train_points) (``docs/pnp.md``); unchanged when n_train_points is None."""
     if n_train_points is None:
         return w2d
     if isinstance(n_train_points, bool) or int(n_train_points) != n_train_points or n_train_points < 1:
@@ -264,7 +266,7 @@ def pose_distribution(
         num_samples: K, AMIS samples per RoI (split over ``options.amis.num_iter`` rounds).
         obj_ids: (B,) BOP ids (default 0).  scores: (B,) in [0, 1] (default 1).
         bboxes: (B, 4) ``x, y, w, h`` pixels of the crops (default: the box around x2d).
-        n_train_points: number of points w2D was normalised over in training (spec §5.1), or None.
+        n_train_points: number of points w2D was normalised over in training (``docs/pnp.md``), or None.
         generator: torch.Generator (on the input device) for reproducible samples.
         options: :class:`DistributionOptions`.
         bounds: ``(lb, ub)`` (B, 2) each, projection clamp (None at test time, as EPro-PnP).

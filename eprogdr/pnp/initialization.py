@@ -1,4 +1,5 @@
-"""Initial poses for the PnP solver (spec §1.6, §6.10): OpenCV EPnP on the top fraction of points by
+"""Initial poses for the PnP solver (EPro-PnP (Chen et al., CVPR 2022)): OpenCV EPnP on the top fraction of
+points by
 weight, random-sample LM (RSLM) proposals, and picking the lowest-cost candidate per RoI.
 
 EPnP is OpenCV's (``cv2.solvePnP(..., SOLVEPNP_EPNP)``), called once per RoI: it has no batched
@@ -78,7 +79,7 @@ def epnp_init(
 def center_translation(
     x3d: torch.Tensor, x2d: torch.Tensor, w2d: torch.Tensor, K: torch.Tensor, eps: float = 1e-6
 ) -> torch.Tensor:
-    """RSLM's translation guess (spec §1.6), over the points with positive weight. -> t (B, 3).
+    """RSLM's translation guess (EPro-PnP), over the points with positive weight. -> t (B, 3).
 
     With x̃ = K⁻¹ x2D: t = [mean(x̃), 1] · sqrt(2/3) · ‖std(X)‖ / ‖std(x̃)‖ (the sqrt(2/3) because
     the 3-axis 3D spread is seen through 2 image axes).
@@ -111,7 +112,7 @@ def rslm_init(
     bounds: Bounds | None = None,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """Random-sample LM proposals (spec §1.6): (P, B, 7) candidate poses, not yet ranked.
+    """Random-sample LM proposals (EPro-PnP): (P, B, 7) candidate poses, not yet ranked.
 
     Each proposal draws ``num_points`` indices per RoI without replacement, with probability
     proportional to the mean weight, starts from ``center_translation`` and a uniformly random

@@ -1,4 +1,5 @@
-"""EPro-PnP's training losses (spec ``eprogdr.md`` §1.8, §6.12): the Monte-Carlo KL loss and the
+"""EPro-PnP's training losses (EPro-PnP (Chen et al., CVPR 2022); EPro-PnP v2 (Chen et al.,
+arXiv:2303.12787, 2023)): the Monte-Carlo KL loss and the
 derivative regulariser.
 
 KL loss. For one RoI the negative log-likelihood of the ground truth under p(y | X) = exp(−f(y)) / Z is
@@ -22,7 +23,8 @@ q⁺ and q_gt:
     L_r = 2 (1 − ⟨q⁺, q_gt⟩²) = 1 − cos θ.
 
 The rotation term follows EPro-PnP (v1b/v2): 1 − cos θ, *twice* GDRNPP's ``angular_distance_rot``
-(1 − cos θ)/2 (spec §5.4). For symmetric objects pass the closest symmetric y_gt.
+(1 − cos θ)/2 (GDRNPP's code, github.com/shanice-l/gdrnpp_bop2022). For symmetric objects pass the closest
+symmetric y_gt.
 """
 
 from __future__ import annotations

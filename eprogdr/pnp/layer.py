@@ -1,7 +1,9 @@
-"""``EProPnP``: the probabilistic PnP layer as an ``nn.Module`` (spec ``eprogdr.md`` §1.5–1.8, §6.9–6.12).
+"""``EProPnP``: the probabilistic PnP layer as an ``nn.Module`` (EPro-PnP (Chen et al., CVPR 2022);
+EPro-PnP v2 (Chen et al., arXiv:2303.12787, 2023); ``docs/pnp.md``).
 
 Training forward (``y_gt`` given), batched over B RoIs:
-1. initial pose: RSLM proposals (4 × 16 points × 3 LM iterations) plus y_gt, lowest cost wins (spec §1.6);
+1. initial pose: RSLM proposals (4 × 16 points × 3 LM iterations) plus y_gt, lowest cost wins (EPro-PnP's
+   training setting);
 2. trust-region LM (5 iterations) from it, without gradient → mode y*, Laplace covariance;
 3. one differentiable Gauss-Newton step from y* → y⁺ (derivative regulariser);
 4. AMIS around y* (samples without gradient, log-weights with gradient through the cost);

@@ -1,6 +1,7 @@
-"""Batched Levenberg-Marquardt (Ceres-style trust region, spec §1.5) and Gauss-Newton fast mode for
+"""Batched Levenberg-Marquardt (Ceres-style trust region as in EPro-PnP (Chen et al., CVPR 2022)) and
+Gauss-Newton fast mode for
 the half-Huber PnP cost, with the Laplace covariance at the solution and one differentiable
-Gauss-Newton step for the derivative regulariser (spec §1.8).
+Gauss-Newton step for the derivative regulariser (EPro-PnP v2).
 
 Hand-written rather than a library solver because it must run as one batched torch computation over
 B RoIs (no per-RoI loop), follow the reference's fixed-iteration trust-region schedule exactly, and
@@ -21,7 +22,7 @@ from eprogdr.pnp.pose_vector import apply_increment
 
 @dataclass(frozen=True)
 class LMOptions:
-    """Solver settings; defaults are EPro-PnP's (spec §1.5, §6.9).
+    """Solver settings; defaults are EPro-PnP's (Chen et al., CVPR 2022, and its released code).
 
     ``fast_mode`` is plain Gauss-Newton: H + eps·I, every step accepted, no Jacobian clipping.
     ``compute_gn_step`` also returns the differentiable one-step ``y_plus`` (costs one more

@@ -8,7 +8,7 @@ out instead: ``quaternion_to_rotation`` and ``apply_increment`` run once per sol
 explicit forms are ~10 tensor ops where roma's generic code is several times more, which dominated
 the solver's time at small N (tests check both against roma / the quaternion product).
 
-The local 6-DoF increment ``δ = [δt (3), δθ (3)]`` is EPro-PnP's (spec §1.3):
+The local 6-DoF increment ``δ = [δt (3), δθ (3)]`` is EPro-PnP's (Chen et al., CVPR 2022):
 ``t ← t + δt`` and ``q ← normalize(q + T(q) δθ)``. Since ``T(q) δθ = (0, −δθ) ⊗ q``, the rotation
 part is a *left* (camera-frame) rotation by ``−2 δθ`` to first order, so ``∂x_cam/∂δθ = [2 R X]_×``.
 """

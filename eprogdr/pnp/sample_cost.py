@@ -1,6 +1,6 @@
 """Inference-only evaluation of the half-Huber PnP cost at many candidate poses per RoI (AMIS samples).
 
-Same function as ``cost.evaluate_cost`` without bounds (spec §1.4), computed for throughput when no
+Same function as ``cost.evaluate_cost`` without bounds (``docs/pnp.md``), computed for throughput when no
 gradient is needed: with P = K R and p = K t per sample, and the per-point weights folded into the
 homogeneous points, one batched matmul gives the three rows ``w_x·(P X + p)_x``, ``w_y·(P X + p)_y`` and
 ``z = (P X + p)_z`` as contiguous (samples × points) blocks, so

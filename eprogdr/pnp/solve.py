@@ -31,8 +31,9 @@ class SolverOptions:
     """Settings of ``solve_pnp``.
 
     Default: EPnP on the top 20 % of points by mean weight, then 3 Gauss-Newton steps on all points
-    in float32 (EPro-PnP's inference setting, spec §1.6/§1.10). ``rslm_proposals > 0`` adds RSLM
-    proposals (spec §6.10: 128 × 8 points × 5 LM iterations). ``lm`` sets the refinement; use
+    in float32 (EPro-PnP's inference setting). ``rslm_proposals > 0`` adds RSLM
+    proposals (EPro-PnP v2 (Chen et al., arXiv:2303.12787, 2023) uses 128 × 8 points × 5 LM iterations).
+    ``lm`` sets the refinement; use
     ``LMOptions(num_iter=10)`` for the trust-region LM. ``compute_dtype=None`` solves in the input
     dtype. ``on_degenerate="raise"`` raises ``InputError`` instead of flagging RoIs.
     """

@@ -16,7 +16,8 @@ error model is set by :class:`SimulatorConfig`:
 The density is an explicit mixture of Gaussians on SE(3) (tangent ξ at each component mean,
 GTSAM convention). Samples are drawn from a broadened copy of it (the proposal) and carry
 importance weights p/q, as AMIS does; ``log_density`` is log p w.r.t. Haar (total mass π², the
-measure of unit quaternions folded onto SO(3), ``eprogdr.md``) x Lebesgue.
+measure of unit quaternions folded onto SO(3), as ``eprogdr.pnp.distribution``; ``docs/conventions.md``) x
+Lebesgue.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Ground-truth masks and ``scene_gt_info`` entries of one rendered image, as BOP defines them.
 
-Definitions follow the toolkit's ``scripts/calc_gt_info.py`` (``bop.md`` §1):
+Definitions follow the toolkit's ``scripts/calc_gt_info.py`` (format: ``docs/bop.md``):
 
 - ``px_count_all`` and ``bbox_obj`` cover the object's whole silhouette, including the part cut off
   by the image border. The toolkit renders on a canvas three times the image size; here only

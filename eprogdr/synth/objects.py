@@ -2,7 +2,8 @@
 
 Each object is built from ``trimesh.creation`` primitives (plus one hand-made tube arc, because
 ``revolve(cap=True)`` needs shapely, which is not installed) and coloured with vertex colours.
-The model frame follows BOP (``bop.md`` §1): Z up for the standing object, origin at the centre
+The model frame follows BOP (Hodaň et al., ECCV 2018; ``docs/bop.md``): Z up for the standing object,
+origin at the centre
 of the 3D bounding box. Symmetries are written from the construction, not detected:
 trimesh's ``mesh.symmetry`` is only a hint.
 

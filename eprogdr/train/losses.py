@@ -1,4 +1,5 @@
-"""The training losses of both phases (GDRNPP §3.4 and EPRO-GDR's phase-2 changes), one function each.
+"""The training losses of both phases (GDR-Net: Wang et al., CVPR 2021; GDRNPP's
+code, github.com/shanice-l/gdrnpp_bop2022; and EPRO-GDR's phase-2 changes), one function each.
 
 Every term returns a scalar; :func:`total_loss` weights them by :class:`LossWeights` and skips terms of
 weight 0 (their inputs may not exist, e.g. EPro-PnP outputs in phase 1). Pose terms on symmetric objects

@@ -1,4 +1,5 @@
-"""Association of detections to object instances when the cameras are known (``sceneopt.md`` §2).
+"""Association of detections to object instances when the cameras are known (CosyPose's object-candidate
+matching: Labbé et al., ECCV 2020; ``docs/sceneopt.md``).
 
 Every component of every detection is put into the world frame with its camera's pose; two
 detections of one label (in different views) agree when some pair of their components is closer

@@ -1,4 +1,4 @@
-"""Spanning-tree initialisation of unknown cameras and of objects (CosyPose §1.4–1.5).
+"""Spanning-tree initialisation of unknown cameras and of objects (CosyPose: Labbé et al., ECCV 2020).
 
 View groups are the connected components of the graph of linked view pairs; each group is
 solved in its own frame (its own gauge) unless camera priors anchor it. Inside a group the

@@ -1,4 +1,5 @@
-"""Relative camera poses for unknown cameras: symmetry-aware RANSAC over view pairs (CosyPose §1.3).
+"""Relative camera poses for unknown cameras: symmetry-aware RANSAC over view pairs (CosyPose:
+Labbé et al., ECCV 2020).
 
 For a view pair (a, b), every component of every detection is a candidate, and every pair of
 candidates with the same label is a tentative match. If candidates α (in a) and β (in b) are the

@@ -1,5 +1,6 @@
 """Batch scene solver: detections as mixture factors between cameras and objects, solved with
-Levenberg–Marquardt (``sceneopt.md`` steps 3–5).
+Levenberg–Marquardt (CosyPose's scene refinement, Labbé et al., ECCV 2020, with mixture
+factors; ``docs/sceneopt_solver.md``).
 
 Methods: "max-sum" (default, exact mixture NLL), "max" (max-mixture), "hybrid" (exact joint MAP
 over each object's detection modes with the cameras fixed, then a joint continuous refinement
@@ -54,8 +55,8 @@ class SceneSolverOptions:
     damping (gtsam backend and the hybrid refinement). damping_initial: the vectorized LM's initial λ
     in units of the median diagonal entry of the Gauss–Newton H (Nielsen's gain-ratio update; see
     ``levenberg_marquardt``). cauchy_k: Cauchy width in whitened units (robust-gaussian).
-    max_hybrid_modes: largest Π_d K_d per object the exact hybrid solver accepts (the spec
-    measured 3⁸ ≈ 6.6k modes at 0.16 s, 3¹⁰ ≈ 59k at 1.8 s). hybrid_iterations: relinearisations
+    max_hybrid_modes: largest Π_d K_d per object the exact hybrid solver accepts (its mode
+    search is exponential in the detections per object). hybrid_iterations: relinearisations
     of one object's mode search; hybrid_rounds: mode-search/refinement rounds when cameras are
     estimated (cameras are held fixed during each search). compute_covariances: call
     gtsam.Marginals at the solution. record_iterations: keep every LM iterate in the history."""

@@ -3,7 +3,7 @@
 With the cameras fixed, each detection d of object o becomes a ``gtsam.HybridNonlinearFactor``
 over a discrete mode m_d ∈ {0..K_d−1} whose components are the Gaussian priors
 (C_v Z_k, Σ_k) on the object, each with the scalar −log w_k (gtsam already adds the Gaussian
-normaliser, ``sceneopt.md`` §(a)). Eliminating the object first leaves a discrete factor over all
+normaliser; ``docs/sceneopt_solver.md``). Eliminating the object first leaves a discrete factor over all
 Π_d K_d joint modes, so the cost is exponential in the views per object: objects above
 ``max_modes`` are refused. The joint MAP (modes, pose) is found by relinearising until the modes
 and the pose stop changing.

@@ -1,6 +1,8 @@
 """Vectorized mixture residuals (libRSF max-sum-mixture and max-mixture) and their Jacobians.
 
-Everything is batched over N detections with K components each (``sceneopt.md``, libRSF section):
+Everything is batched over N detections with K components each (max-sum-mixture: Pfeifer, Lange & Protzel,
+RA-L 2021,
+as in their libRSF):
 component k has whitened residual r_k = R_k e_k (e_k the BetweenFactorPose3 error
 Log(Z_k⁻¹ T_world_cam⁻¹ T_world_obj)) and scale c_k = w_k det R_k. With k* = argmax_k
 (log c_k − ½‖r_k‖²) both models output [r_{k*}; ρ] ∈ ℝ⁷:

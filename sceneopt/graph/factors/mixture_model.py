@@ -3,7 +3,7 @@ information matrices and log scales, validated, and padded into batches.
 
 Component k (the outlier component last) has mean ``Z_k = T_cam_obj``, covariance Σ_k = L_k L_kᵀ,
 square-root information R_k = L_k⁻¹ (Λ_k = R_kᵀ R_k) and scale ``log c_k = log w_k + log det R_k``
-(the common (2π)^{-3} is dropped, ``sceneopt.md`` libRSF section).
+(the common (2π)^{-3} is dropped, as in libRSF: Pfeifer et al., RA-L 2021).
 """
 
 from __future__ import annotations
