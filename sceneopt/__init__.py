@@ -7,7 +7,8 @@ The layers, one sub-package each:
 - ``sceneopt.graph``: mixture factors, the graph layout, Levenberg-Marquardt, iSAM2, the solvers
   (gtsam);
 - ``sceneopt.outputs``: scene.json / results.csv export, the rerun recording, the summary report;
-- ``sceneopt.pipeline`` runs them in order; ``sceneopt.cli`` is the command line.
+- ``sceneopt.pipeline`` runs them in order; ``sceneopt.runner`` is the whole job from images
+  (``sceneopt.run``: detect, estimate, optimize, score, write); ``sceneopt.cli`` is the command line.
 
 The main entry points (see ``docs/sceneopt.md`` and ``docs/sceneopt_solver.md``) are importable from
 here; each is loaded on first use, so ``import sceneopt`` loads neither gtsam nor rerun.
@@ -34,6 +35,12 @@ _EXPORTS = {
     "SceneSolverOptions": "sceneopt.graph.solver",
     "solve_scene": "sceneopt.graph.solver",
     "save_scenes_rrd": "sceneopt.outputs.viz",
+    "run": "sceneopt.runner",
+    "optimize": "sceneopt.runner",
+    "visualize": "sceneopt.runner",
+    "RunOptions": "sceneopt.runner",
+    "RunResult": "sceneopt.runner",
+    "load_image_set": "sceneopt.inputs.images",
 }
 
 __all__ = [
@@ -41,24 +48,32 @@ __all__ = [
     "PipelineOptions",
     "SceneEstimate",
     "SceneProblem",
+    "RunOptions",
+    "RunResult",
     "SceneSolverOptions",
     "build_problems",
     "distributions_from_source",
+    "load_image_set",
     "load_scene_json",
+    "optimize",
     "optimize_scenes",
+    "run",
     "save_scene_json",
     "save_scenes_rrd",
     "scene_to_pose_estimates",
     "solve_scene",
+    "visualize",
 ]
 
 if TYPE_CHECKING:
     from sceneopt.graph.incremental import IncrementalScene
     from sceneopt.graph.solver import SceneSolverOptions, solve_scene
+    from sceneopt.inputs.images import load_image_set
     from sceneopt.outputs.export import load_scene_json, save_scene_json, scene_to_pose_estimates
     from sceneopt.outputs.viz import save_scenes_rrd
     from sceneopt.pipeline import PipelineOptions, build_problems, distributions_from_source, optimize_scenes
     from sceneopt.problem import SceneProblem
+    from sceneopt.runner import RunOptions, RunResult, optimize, run, visualize
     from sceneopt.scene import SceneEstimate
 
 

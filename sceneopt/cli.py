@@ -328,5 +328,12 @@ def view(
         raise typer.Exit(code=1) from None
 
 
+# `sceneopt run` and `sceneopt demo` live in sceneopt.cli_run (the whole job from images).
+from sceneopt.cli_run import demo_command, run_command  # noqa: E402
+
+app.command("run")(run_command)
+app.command("demo")(demo_command)
+
+
 if __name__ == "__main__":
     app()

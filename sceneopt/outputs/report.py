@@ -14,9 +14,15 @@ if TYPE_CHECKING:
 
 
 def print_summary(
-    console: Console, solved: Sequence[SolvedScene], out: Path, rrd: bool, notes: Sequence[str] = ()
+    console: Console,
+    solved: Sequence[SolvedScene],
+    out: Path,
+    rrd: bool,
+    notes: Sequence[str] = (),
+    files: Sequence[str] | None = None,
 ) -> None:
-    """The summary table of ``sceneopt optimize``, its notes and the files written."""
+    """The summary table of ``sceneopt optimize``, its notes and the files written (``files``: the
+    names in ``out``; default ``optimize``'s)."""
     table = Table(title="sceneopt: scenes")
     # Short headers: the table must fit an 80-column terminal; the caption spells them out.
     table.caption = (
@@ -56,5 +62,7 @@ def print_summary(
             f"scene {sid} obj_id {d.obj_id} ({d.n_views} view, score {d.score:.2f})" for sid, d in dropped
         )
     console.print(line, markup=False, highlight=False)
-    files = ["scene.json", "results.csv"] + (["scene.rrd"] if rrd else [])
-    console.print(f"wrote {', '.join(str(out / f) for f in files)}", markup=False, highlight=False)
+    if files is None:
+        files = ["scene.json", "results.csv"] + (["scene.rrd"] if rrd else [])
+    if files:
+        console.print(f"wrote {', '.join(str(out / f) for f in files)}", markup=False, highlight=False)

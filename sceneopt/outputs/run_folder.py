@@ -53,18 +53,30 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-class RunFolder:
-    """``<out>`` of one ``sceneopt optimize`` run (see the module docstring)."""
+def resumable(out: Path, fingerprint: str) -> bool:
+    """Whether ``out`` holds an unfinished run with this fingerprint (started again, it resumes)."""
+    state = _read_json(Path(out) / STATE_DIR / "run.json")
+    return isinstance(state, dict) and state.get("fingerprint") == fingerprint
 
-    def __init__(self, out: Path, fingerprint: str, *, overwrite: bool = False):
+
+class RunFolder:
+    """``<out>`` of one ``sceneopt optimize`` run (see the module docstring).
+
+    ``outputs``: the names of the run's output files (``sceneopt run`` writes more than ``OUTPUTS``).
+    """
+
+    def __init__(
+        self, out: Path, fingerprint: str, *, overwrite: bool = False, outputs: Iterable[str] = OUTPUTS
+    ):
         self.out = Path(out)
         self.fingerprint = fingerprint
+        self.outputs = tuple(outputs)
         self.state = self.out / STATE_DIR
         manifest = _read_json(self.out / MANIFEST)
         state = _read_json(self.state / "run.json")
         same_done = isinstance(manifest, dict) and manifest.get("fingerprint") == fingerprint
         same_state = isinstance(state, dict) and state.get("fingerprint") == fingerprint
-        others = [n for n in OUTPUTS if (self.out / n).exists()]
+        others = [n for n in self.outputs if (self.out / n).exists()]
         if self.state.exists() and not same_state:
             if not overwrite:
                 raise InputError(
@@ -117,7 +129,7 @@ class RunFolder:
         """After the last output: remove older outputs this run did not write, write the manifest,
         drop the per-scene state."""
         files = list(files)
-        for name in OUTPUTS:
+        for name in self.outputs:
             if name not in files:
                 (self.out / name).unlink(missing_ok=True)
         manifest = {

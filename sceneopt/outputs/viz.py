@@ -7,6 +7,7 @@ Entity layout, per scene (``root = scene_{scene_id:06d}``), world frame Z up:
 - ``{root}/world/cameras/view_{id}/detections/det_{i}``: the detection's pose samples (object origins
   in the camera frame), coloured by label, sized by weight; component means as labelled points.
   They sit beside the pinhole, not under it: 3D content under a pinhole is drawn by no 3D view.
+  The detections' 2D boxes go on the image, at ``.../view_{id}/pinhole/boxes``.
 - ``{root}/world/objects/obj_{k}``: ``Transform3D`` = ``T_world_obj`` (per solver step), with a static
   ``mesh`` child (model frame), a labelled ``box`` and a ``covariance`` child: the translation
   ellipsoid at ``VizOptions.ellipsoid_sigma`` σ in the object (body) frame, where GTSAM's ``v``
@@ -143,8 +144,12 @@ def log_scene(
     images: Mapping[int, np.ndarray] | None = None,
     options: VizOptions | None = None,
     ground_truth: Sequence[tuple[int, np.ndarray]] | None = None,
+    boxes: Sequence[tuple[int, int, Sequence[float], float]] | None = None,
 ) -> list[str]:
     """Log one scene (problem + solution) to ``rec``; returns notes on what could not be logged.
+
+    boxes: the 2D detections, (view_id, obj_id, (x, y, w, h) px, score), drawn on the images at
+    ``{cam}/pinhole/boxes``; when None, the boxes of the problem's distributions are drawn.
 
     models: obj_id -> model for meshes (bounding boxes are logged when a model is missing).
     images: view_id -> (H, W, 3) uint8 RGB; when None and ``options.log_images``, the views'
@@ -181,6 +186,29 @@ def log_scene(
                 notes.append(
                     f"scene {problem.scene_id} view {view.view_id}: image {view.image_path} not found"
                 )
+
+    if boxes is None:
+        boxes = [
+            (d.view_id, d.obj_id, d.distribution.bbox, d.score)
+            for d in problem.detections
+            if d.distribution is not None and d.distribution.bbox is not None
+        ]
+    by_view: dict[int, list[tuple[int, Sequence[float], float]]] = {}
+    for view_id, obj_id, bbox, score in boxes:
+        by_view.setdefault(int(view_id), []).append((int(obj_id), bbox, float(score)))
+    for view_id, items in by_view.items():
+        if view_id not in views:
+            continue
+        rec.log(
+            f"{world}/cameras/view_{view_id:06d}/pinhole/boxes",
+            rr.Boxes2D(
+                array=np.array([b for _, b, _ in items], dtype=np.float32).reshape(-1, 4),
+                array_format=rr.Box2DFormat.XYWH,
+                colors=[label_color(o) for o, _, _ in items],
+                labels=[f"obj {o} ({sc:.2f})" for o, _, sc in items],
+            ),
+            static=True,
+        )
 
     if options.log_samples:
         for det in problem.detections:
@@ -367,12 +395,14 @@ def save_scenes_rrd(
     recording_id: str | None = None,
     ground_truth: Mapping[int, Sequence[tuple[int, np.ndarray]]] | None = None,
     notes: list[str] | None = None,
+    boxes: Mapping[int, Sequence[tuple[int, int, Sequence[float], float]]] | None = None,
 ) -> Path:
     """Log every (problem, estimate) pair into one ``.rrd`` file with its blueprint, written atomically.
 
     recording_id: None gives a fresh random id per call (a run never merges into another in an open
     viewer). ground_truth: scene_id -> (obj_id, T_world_obj) in the estimate's frame. notes: if
-    given, receives what could not be logged (missing image files).
+    given, receives what could not be logged (missing image files). boxes: scene_id -> the 2D
+    detections (``log_scene``), e.g. a detector's boxes, those without a pose included.
     """
     options = options or VizOptions()
     path = Path(path)
@@ -385,7 +415,10 @@ def save_scenes_rrd(
     rec.send_blueprint(scene_blueprint(scenes), make_active=False, make_default=True)
     for problem, estimate in scenes:
         gt = None if ground_truth is None else ground_truth.get(problem.scene_id)
-        got = log_scene(rec, problem, estimate, models=models, options=options, ground_truth=gt)
+        bx = None if boxes is None else boxes.get(problem.scene_id, [])
+        got = log_scene(
+            rec, problem, estimate, models=models, options=options, ground_truth=gt, boxes=bx
+        )
         if notes is not None:
             notes.extend(got)
     rec.flush()

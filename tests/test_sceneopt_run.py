@@ -1,0 +1,234 @@
+"""``sceneopt run``: images to an optimized scene (tiny checkpoints, ground-truth or file boxes), its run
+folder, the scores side by side, and one test per kind of bad input (message checked, nothing that
+looks finished left behind)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+from typer.testing import CliRunner
+
+from eprogdr.bop.detections import Detection, read_detections_json, write_detections_json
+from eprogdr.bop.results import read_results_csv
+from eprogdr.distribution import load_distributions
+from sceneopt.cli import app
+from sceneopt.outputs.run_folder import MANIFEST
+from sceneopt.runner import RUN_OUTPUTS
+from tests.test_sceneopt_inputs import plain_folder
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tiny_multiview_dataset):
+    return tiny_multiview_dataset / "test" / "000000"
+
+
+@pytest.fixture(scope="module")
+def ckpt(tiny_checkpoints):
+    return str(tiny_checkpoints["phase2"])
+
+
+class _Flat:
+    """A CLI result whose output has its line wrapping undone (rich wraps at 80 columns)."""
+
+    def __init__(self, r):
+        self.exit_code = r.exit_code
+        self.output = " ".join(r.output.split())
+
+
+def _run(*args):
+    return _Flat(runner.invoke(app, ["run", *map(str, args), "--samples", "32"]))
+
+
+def _looks_finished(out) -> bool:
+    return (out / MANIFEST).exists() or any((out / n).exists() for n in RUN_OUTPUTS)
+
+
+@pytest.fixture(scope="module")
+def gt_run(scene_dir, ckpt, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    r = _run(scene_dir, "--estimator", ckpt, "--gt-boxes", "--out", out)
+    assert r.exit_code == 0, r.output
+    return out, r.output
+
+
+def test_run_writes_the_run_folder_and_scores_side_by_side(gt_run, scene_dir):
+    out, output = gt_run
+    manifest = json.loads((out / MANIFEST).read_text())
+    assert sorted(manifest["files"]) == sorted(RUN_OUTPUTS)
+    assert not (out / ".sceneopt-run").exists()
+    dets = read_detections_json(out / "detections.json")
+    dists = load_distributions(out / "distributions.npz")
+    single = read_results_csv(out / "single_view_results.csv")
+    assert len(dets) >= len(dists) == len(single) > 0
+    assert {(d.scene_id, d.im_id) for d in dists} <= {(0, i) for i in range(3)}
+    assert read_results_csv(out / "results.csv")
+    scores = json.loads((out / "scores.json").read_text())
+    assert set(scores) == {"single-view", "multi-view"}
+    assert "single-view vs multi-view" in output and "AR_MSSD" in output
+    for stage in ("detect", "estimate", "optimize", "score", "write"):
+        assert stage in output
+    assert "sceneopt view" in output
+
+
+def test_run_recording_holds_images_boxes_samples_and_meshes(gt_run):
+    out, _ = gt_run
+    entities = set(RrdReader(out / "scene.rrd").store().schema().entity_paths())
+    cam = "/scene_000000/world/cameras/view_000000"
+    assert f"{cam}/pinhole/image" in entities and f"{cam}/pinhole/boxes" in entities
+    assert any(e.startswith(f"{cam}/detections/") and e.endswith("/samples") for e in entities)
+    assert any(e.startswith("/scene_000000/world/objects/") and e.endswith("/mesh") for e in entities)
+
+
+def test_plain_folder_with_a_detections_file_and_unknown_cameras(scene_dir, ckpt, tmp_path, gt_run):
+    root = plain_folder(scene_dir, tmp_path / "imgs", poses=False)
+    dets = read_detections_json(gt_run[0] / "detections.json")  # scene 0, im_ids 0..2: the same images
+    write_detections_json(tmp_path / "dets.json", dets)
+    out = tmp_path / "out"
+    r = _run(
+        root,
+        "--models",
+        scene_dir.parent.parent / "models",
+        "--estimator",
+        ckpt,
+        "--detections",
+        tmp_path / "dets.json",
+        "--out",
+        out,
+        "--min-views",
+        "1",
+    )
+    assert r.exit_code == 0, r.output
+    assert "cameras unknown" in r.output and (out / MANIFEST).is_file()
+    assert not (out / "scores.json").exists()  # no ground truth in a plain folder
+
+
+def test_python_api_runs_without_an_output_folder(scene_dir, ckpt):
+    import sceneopt
+    from sceneopt.runner import RunOptions
+
+    result = sceneopt.run(scene_dir, estimator=ckpt, gt_boxes=True, options=RunOptions(num_samples=32))
+    assert result.out is None and result.files == () and result.cameras == "known"
+    assert result.scores is not None and len(result.single_view) == len(result.distributions)
+    assert set(result.seconds) == {"load", "detect", "estimate", "optimize", "score", "write"}
+
+
+# ------------------------------------------------------------------------------------- bad input
+
+
+def test_empty_image_folder(tmp_path, ckpt):
+    (tmp_path / "empty").mkdir()
+    r = _run(
+        tmp_path / "empty", "--models", "demo", "--estimator", ckpt, "--gt-boxes", "--out", tmp_path / "o"
+    )
+    assert r.exit_code == 2
+    assert "empty: IMAGES: no images" in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_image_without_cameras_entry(scene_dir, ckpt, tmp_path):
+    root = plain_folder(scene_dir, tmp_path / "imgs")
+    shutil.copy(root / "view_0.png", root / "new.png")
+    r = _run(root, "--models", "demo", "--estimator", ckpt, "--gt-boxes", "--out", tmp_path / "o")
+    assert r.exit_code == 2 and "cameras.json: images.new.png: image new.png has no entry" in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_corrupt_image(scene_dir, ckpt, tmp_path):
+    copy = tmp_path / "ds" / "test" / "000000"
+    shutil.copytree(scene_dir, copy)
+    shutil.copytree(scene_dir.parent.parent / "models", tmp_path / "ds" / "models")
+    png = copy / "rgb" / "000001.png"
+    png.write_bytes(png.read_bytes()[:500])
+    r = _run(copy, "--estimator", ckpt, "--gt-boxes", "--out", tmp_path / "o")
+    assert r.exit_code == 2 and "000001.png: cannot decode the image" in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_checkpoint_for_other_objects(scene_dir, ckpt, tmp_path):
+    # The tiny checkpoint knows objects 1, 3, 5, 6; the built-in demo models are 1-6.
+    r = _run(scene_dir, "--models", "demo", "--estimator", ckpt, "--gt-boxes", "--out", tmp_path / "o")
+    assert r.exit_code == 2
+    assert (
+        "--models: the checkpoint was trained for objects [1, 3, 5, 6], the models are [1, 2, 3, 4, 5, 6]"
+        in (r.output)
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_detections_for_an_unknown_object(scene_dir, ckpt, tmp_path):
+    write_detections_json(tmp_path / "d.json", [Detection(0, 0, 77, (10, 10, 30, 30), 0.9)])
+    r = _run(scene_dir, "--estimator", ckpt, "--detections", tmp_path / "d.json", "--out", tmp_path / "o")
+    assert r.exit_code == 2
+    assert "d.json: obj_id: 0/0, detection 0: obj_id 77 is not among the models [1, 3, 5, 6]" in (r.output)
+    assert not (tmp_path / "o").exists()
+
+
+def test_detections_for_an_image_the_set_lacks(scene_dir, ckpt, tmp_path):
+    write_detections_json(tmp_path / "d.json", [Detection(0, 9, 1, (10, 10, 30, 30), 0.9)])
+    r = _run(scene_dir, "--estimator", ckpt, "--detections", tmp_path / "d.json", "--out", tmp_path / "o")
+    assert r.exit_code == 2 and "0/9, detection 0: no such image" in r.output
+
+
+def test_existing_output_folder_needs_overwrite(gt_run, scene_dir, ckpt):
+    out, _ = gt_run
+    before = (out / MANIFEST).read_text()
+    r = _run(scene_dir, "--estimator", ckpt, "--gt-boxes", "--out", out)
+    assert r.exit_code == 2 and "is a folder that is not empty; pass --overwrite" in r.output
+    assert (out / MANIFEST).read_text() == before
+    r = _run(scene_dir, "--estimator", ckpt, "--gt-boxes", "--out", out, "--overwrite")
+    assert r.exit_code == 0, r.output
+
+
+def test_missing_detector_or_its_checkpoint(scene_dir, ckpt, tmp_path):
+    r = _run(scene_dir, "--estimator", ckpt, "--detector", tmp_path / "none.pt", "--out", tmp_path / "o")
+    assert r.exit_code == 2 and "--detector: " in r.output
+    assert "detector checkpoint not found" in r.output or "not in this installation" in r.output
+    r = _run(scene_dir, "--estimator", ckpt, "--out", tmp_path / "o")
+    assert r.exit_code == 2 and "give exactly one of --detector, --detections and --gt-boxes" in r.output
+
+
+def test_ctrl_c_leaves_an_unfinished_run_that_resumes(scene_dir, ckpt, tmp_path, monkeypatch):
+    import sceneopt.runner as runner_mod
+
+    real = runner_mod.optimize
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner_mod, "optimize", interrupted)
+    out = tmp_path / "o"
+    r = _run(scene_dir, "--estimator", ckpt, "--gt-boxes", "--out", out)
+    assert r.exit_code == 130
+    assert "interrupted: " in r.output and "holds an unfinished run (no sceneopt_run.json)" in r.output
+    assert not _looks_finished(out)
+    assert (out / ".sceneopt-run" / "estimate.meta.json").is_file()  # the distributions were kept
+
+    # Started again with the same inputs, it goes on from the kept distributions (never re-estimates).
+    def no_estimate(*a, **k):
+        raise AssertionError("estimated again")
+
+    monkeypatch.setattr(runner_mod, "optimize", real)
+    monkeypatch.setattr(runner_mod, "estimate_images", no_estimate)
+    r = _run(scene_dir, "--estimator", ckpt, "--gt-boxes", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert (out / MANIFEST).is_file() and not (out / ".sceneopt-run").exists()
+
+
+def test_recording_is_strict_rerun_clean(gt_run, scene_dir, ckpt, tmp_path):
+    # The boxes and the other archetypes are valid in rerun's strict mode.
+    rr.set_strict_mode(True)
+    try:
+        r = _run(scene_dir, "--estimator", ckpt, "--gt-boxes", "--out", tmp_path / "o", "--min-views", "1")
+    finally:
+        rr.set_strict_mode(False)
+    assert r.exit_code == 0, r.output
+    assert np.isfinite(
+        json.loads((tmp_path / "o" / "scores.json").read_text())["multi-view"]["bop19_average_recall"]
+    )
