@@ -3,6 +3,7 @@
     .venv/bin/python bench/sceneopt.py [--scenes 6] [--width 640 --height 480] [--dataset DIR]
         [--methods robust-gaussian,max,max-sum,hybrid] [--cameras known,unknown]
         [--scaling-views 25,50,100,200] [--scaling-objects 20] [--skip-accuracy] [--skip-scaling]
+        [--pipeline-views 10,20,40,80] [--skip-pipeline-scaling]
 
 Accuracy (one run, side by side): a synthetic multi-view test split (5 views, 5-10 demo objects per
 scene, rendered by ``eprogdr.synth``) with distributions from the simulator's "ambiguous" error model
@@ -26,6 +27,13 @@ truth (a solve that ends in a wrong minimum is not a valid timing), the ratio fo
 of the detections (target ≤ 2.3, on wall time; the process CPU time is shown beside it because the
 machine is shared) and whether 100 x 20 is ≤ 2 s. Times are the best of ``--repeats`` runs, the
 repeats interleaved over the sizes.
+
+Camera-mode scaling (``--pipeline-views``): one rendered scene of V ring views x 8 objects
+(``--pipeline-width`` x ``--pipeline-height``, ambiguous distributions) per size, timed end to end
+(front-end + max-sum solve + re-association) with known and with unknown cameras, with AR of both.
+Unknown cameras add pairwise RANSAC and the spanning-tree initialisation; the checks are the
+issue-10 targets: unknown ≤ 4 x known at 40 views, and the unknown time ratio per doubling of the
+views ≤ 2.5.
 """
 
 from __future__ import annotations
@@ -74,6 +82,9 @@ TARGET_CAM_DEG = 1.0
 TARGET_CAM_M = 0.01
 TARGET_SCALING_S = 2.0
 TARGET_DOUBLING = 2.3
+TARGET_UNKNOWN_VS_KNOWN = 4.0  # at TARGET_UNKNOWN_VIEWS views
+TARGET_UNKNOWN_VIEWS = 40
+TARGET_UNKNOWN_DOUBLING = 2.5
 
 
 # ----------------------------------------------------------------------------- accuracy
@@ -441,6 +452,105 @@ def print_scaling(rows: list[dict]) -> None:
             )
 
 
+# ----------------------------------------------------------------------------- camera-mode scaling
+
+
+def pipeline_scaling(args) -> list[dict]:
+    """End-to-end time and AR per view count, known vs unknown cameras (best of --repeats)."""
+    with tempfile.TemporaryDirectory(prefix="bench_sceneopt_views_") as tmp:
+        return [_pipeline_size(Path(tmp), int(v), args) for v in args.pipeline_views.split(",")]
+
+
+def _pipeline_size(root: Path, v: int, args) -> dict:
+    opts = PipelineOptions()
+    cfg = SynthConfig(
+        split="test",
+        n_scenes=1,
+        views=v,
+        width=args.pipeline_width,
+        height=args.pipeline_height,
+        seed=args.seed,
+        objects_per_scene=(8, 8),
+    )
+    generate_dataset(root / f"views_{v}", cfg, show_progress=False)
+    ds = BopDataset(root / f"views_{v}")
+    dets = simulate_distributions(ds, "test", SimulatorConfig.preset("ambiguous"), seed=args.seed)
+    row: dict = {"views": v, "detections": len(dets)}
+    for cams in ("known", "unknown"):
+        best = math.inf
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            problems, reports = build_problems(ds, "test", dets, cameras=cams, options=opts)
+            solved = optimize_scenes(problems, reports, method="max-sum", options=opts)
+            best = min(best, time.perf_counter() - t0)
+        est = [e for s in solved for e in scene_to_pose_estimates(s.estimate, s.problem)]
+        row[cams] = best
+        row[f"ar {cams}"] = evaluate(ds, "test", est, progress=False).overall.ar
+        row[f"groups {cams}"] = len(reports[0].view_groups)
+    console.print(
+        f"{v} views: known {row['known']:.2f} s (AR {row['ar known']:.4f}), "
+        f"unknown {row['unknown']:.2f} s (AR {row['ar unknown']:.4f})"
+    )
+    return row
+
+
+def print_pipeline_scaling(rows: list[dict]) -> None:
+    table = Table(
+        title="known vs unknown cameras: front-end + max-sum solve + re-association, one scene x 8 objects"
+    )
+    for col in (
+        "views",
+        "detections",
+        "known (s)",
+        "unknown (s)",
+        "unknown / known",
+        "doubling ratio (unknown)",
+        "doubling ratio (known)",
+        "AR known",
+        "AR unknown",
+        "view groups (unknown)",
+    ):
+        table.add_column(col, justify="right")
+    prev = None
+    doubling = []
+    for r in rows:
+        dbl_u = dbl_k = "-"
+        if prev is not None and r["views"] == 2 * prev["views"]:
+            doubling.append((r["views"], r["unknown"] / prev["unknown"]))
+            dbl_u = f"{r['unknown'] / prev['unknown']:.2f}"
+            dbl_k = f"{r['known'] / prev['known']:.2f}"
+        table.add_row(
+            str(r["views"]),
+            str(r["detections"]),
+            f"{r['known']:.2f}",
+            f"{r['unknown']:.2f}",
+            f"{r['unknown'] / r['known']:.2f}",
+            dbl_u,
+            dbl_k,
+            f"{r['ar known']:.4f}",
+            f"{r['ar unknown']:.4f}",
+            str(r["groups unknown"]),
+        )
+        prev = r
+    console.print(table)
+    at = [r for r in rows if r["views"] == TARGET_UNKNOWN_VIEWS]
+    if at:
+        ratio = at[0]["unknown"] / at[0]["known"]
+        ok = ratio <= TARGET_UNKNOWN_VS_KNOWN
+        console.print(
+            f"[{'green' if ok else 'red'}]{'PASS' if ok else 'FAIL'}[/] unknown / known cameras at "
+            f"{TARGET_UNKNOWN_VIEWS} views <= {TARGET_UNKNOWN_VS_KNOWN}: {ratio:.2f}"
+        )
+    if doubling:
+        worst = max(x for _, x in doubling)
+        ok = worst <= TARGET_UNKNOWN_DOUBLING
+        console.print(
+            f"[{'green' if ok else 'red'}]{'PASS' if ok else 'FAIL'}[/] unknown-camera time ratio per "
+            f"doubling of the views <= {TARGET_UNKNOWN_DOUBLING}: max {worst:.2f} "
+            f"({', '.join(f'{v // 2}->{v}: {x:.2f}' for v, x in doubling)})"
+        )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenes", type=int, default=6)
@@ -456,13 +566,20 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--skip-scaling", action="store_true")
+    p.add_argument("--pipeline-views", default="10,20,40,80", help="View counts of the camera-mode scaling.")
+    p.add_argument("--pipeline-width", type=int, default=320)
+    p.add_argument("--pipeline-height", type=int, default=240)
+    p.add_argument("--skip-pipeline-scaling", action="store_true")
     args = p.parse_args()
     acc = None if args.skip_accuracy else accuracy(args)
     sca = None if args.skip_scaling else scaling(args)
+    pipe = None if args.skip_pipeline_scaling else pipeline_scaling(args)
     if acc is not None:
         print_accuracy(acc, args.scenes * 5)
     if sca is not None:
         print_scaling(sca)
+    if pipe is not None:
+        print_pipeline_scaling(pipe)
 
 
 if __name__ == "__main__":

@@ -136,17 +136,23 @@ def initialize_unknown_cameras(
     pos = {d.index: k for k, d in enumerate(detections)}
     edges = [(pos[a], pos[b], d) for l in links for (a, b, d) in l.matches]
     world = [np.einsum("ij,cjk->cik", T_world_cam[d.view_id], component_poses(d)) for d in detections]
-    # World-frame agreement inside each group, for views RANSAC did not pair directly.
+    # World-frame agreement inside each group, for views RANSAC did not pair directly. One batched
+    # distance matrix per label (as in associate_known_cameras), not one call per detection pair:
+    # with many views the per-pair calls cost more than the RANSAC.
     for label in sorted({d.obj_id for d in detections}):
         idx = [k for k, d in enumerate(detections) if d.obj_id == label]
-        for i_pos, i in enumerate(idx):
-            for j in idx[i_pos + 1 :]:
-                di, dj = detections[i], detections[j]
-                if di.view_id == dj.view_id or group_of[di.view_id] != group_of[dj.view_id]:
-                    continue
-                dd = pairwise_component_distances(world[i], corners[label], symmetries[label], world[j]).min()
-                if dd < world_threshold:
-                    edges.append((i, j, float(dd)))
+        if len(idx) < 2:
+            continue
+        flat = np.concatenate([world[i] for i in idx])
+        starts = np.cumsum([0] + [len(world[i]) for i in idx[:-1]])
+        d = pairwise_component_distances(flat, corners[label], symmetries[label])
+        # Detection level: the closest pair of their components.
+        det_d = np.minimum.reduceat(np.minimum.reduceat(d, starts, axis=0), starts, axis=1)
+        views = np.array([detections[i].view_id for i in idx])
+        grp = np.array([group_of[v] for v in views])
+        ok = (views[:, None] != views[None, :]) & (grp[:, None] == grp[None, :]) & (det_d < world_threshold)
+        a, b = np.nonzero(np.triu(ok, 1))
+        edges.extend((idx[i], idx[j], float(det_d[i, j])) for i, j in zip(a, b, strict=True))
     det_groups = group_with_view_exclusivity(len(detections), [d.view_id for d in detections], edges)
     objects = hypotheses_from_groups(detections, det_groups, world, symmetries, corners, options)
     return Initialization(T_world_cam, tuple(tuple(g) for g in groups), objects, tuple(free), tuple(roots))

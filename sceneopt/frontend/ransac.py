@@ -17,6 +17,16 @@ the detection level greedily in increasing distance (exactly for the best hypoth
 bound); the score is (n_inliers, −Σ distance). A pair is linked with ≥ 3 inliers, or ≥ 1 when both
 views carry a camera prior (whose relative pose is then also a hypothesis). Written here in NumPy
 because CosyPose's implementation is C++/CUDA tied to its own tensors.
+
+Which pairs (``select_pairs``): matching every pair is O(V²) RANSACs, each a few tens of ms, which
+made a 120-view scene take 24 min. A pair can only link if its labels allow ``min_inliers``
+one-to-one matches (Σ_label min(n_a, n_b), an exact bound), so the others are never tried; of the
+rest, each view is matched with ``max_neighbours`` partners (half its best-sharing, nearest-id
+views; half spread over the equally-sharing rest, for long-range links), plus a maximum spanning
+tree of the sharing graph so the tried pairs connect every view that could connect. When a tried
+pair fails and leaves the linked graph split, further pairs across the split are tried, best-sharing
+first, at most ``max_neighbours`` more per view. Scenes of up to ``max_neighbours`` + 1 views are
+matched on every pair, as before. Each view's candidates are built once, not once per pair.
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
 from sceneopt.frontend.association import component_poses, component_sigmas
 from sceneopt.frontend.symmetric_distance import symmetric_distance
@@ -39,7 +50,9 @@ class RansacOptions:
     """threshold: metres (mean symmetric corner distance), widened per match to gate_sigmas x the
     combined RMS corner uncertainty of its two components (0 disables). min_inliers: per view pair
     (3, CosyPose); min_inliers_with_prior: when both views have a camera prior. max_hypotheses per view pair;
-    n_exact: hypotheses re-scored with the exact one-to-one matching; seed: for the subset."""
+    n_exact: hypotheses re-scored with the exact one-to-one matching; seed: for the subset.
+    max_neighbours: views each view is matched with (its best-sharing ones, see ``select_pairs``);
+    None matches every pair that shares enough labels."""
 
     threshold: float = 0.02
     gate_sigmas: float = 2.5
@@ -48,6 +61,12 @@ class RansacOptions:
     max_hypotheses: int = 30000
     n_exact: int = 16
     seed: int = 0
+    max_neighbours: int | None = 8
+
+    def __post_init__(self) -> None:
+        k = self.max_neighbours
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
+            raise InputError(f"expected a positive integer or None, got {k!r}", field="max_neighbours")
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,6 +95,7 @@ class _Candidates:
     T: np.ndarray  # (n, 4, 4) T_cam_obj
     centre: np.ndarray  # (n, 3) box centre in the camera frame
     sigma: np.ndarray  # (n,) RMS corner uncertainty (m)
+    T_inv: np.ndarray  # (n, 4, 4) T_obj_cam, the inverse of T
 
 
 def _candidates(dets: Sequence[Detection], corners: Mapping[int, np.ndarray]) -> _Candidates:
@@ -90,10 +110,16 @@ def _candidates(dets: Sequence[Detection], corners: Mapping[int, np.ndarray]) ->
         centres.append(P[:, :3, :3] @ c + P[:, :3, 3])
     if not dets:
         return _Candidates(
-            np.zeros(0, int), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3)), np.zeros(0)
+            np.zeros(0, int),
+            np.zeros(0, int),
+            np.zeros((0, 4, 4)),
+            np.zeros((0, 3)),
+            np.zeros(0),
+            np.zeros((0, 4, 4)),
         )
+    T = np.concatenate(poses)
     return _Candidates(
-        np.array(det), np.array(label), np.concatenate(poses), np.concatenate(centres), np.concatenate(sigmas)
+        np.array(det), np.array(label), T, np.concatenate(centres), np.concatenate(sigmas), invert_pose(T)
     )
 
 
@@ -136,6 +162,20 @@ def ransac_pair(
         return None
     view_a, view_b = dets_a[0].view_id, dets_b[0].view_id
     ca, cb = _candidates(dets_a, corners), _candidates(dets_b, corners)
+    return _ransac_candidates(view_a, view_b, ca, cb, symmetries, corners, options, T_prior_ab)
+
+
+def _ransac_candidates(
+    view_a: int,
+    view_b: int,
+    ca: _Candidates,
+    cb: _Candidates,
+    symmetries: Mapping[int, np.ndarray],
+    corners: Mapping[int, np.ndarray],
+    options: RansacOptions,
+    T_prior_ab: np.ndarray | None,
+) -> PairLink | None:
+    """``ransac_pair`` on candidates built beforehand (once per view by ``match_views``)."""
     ma, mb = np.nonzero(ca.label[:, None] == cb.label[None, :])  # tentative matches (n_m,)
     min_inl = options.min_inliers if T_prior_ab is None else options.min_inliers_with_prior
     if len(ma) == 0:
@@ -143,7 +183,7 @@ def ransac_pair(
 
     # Hypotheses: every match with every symmetry of its label.
     hyps = []
-    T_b_inv = invert_pose(cb.T)
+    T_b_inv = cb.T_inv
     for label in np.unique(ca.label[ma]):
         sel = ca.label[ma] == label
         S = symmetries[int(label)]
@@ -214,6 +254,113 @@ def ransac_pair(
     return PairLink(view_a, view_b, H[h], tuple(matches))
 
 
+class _UnionFind:
+    def __init__(self, items: Sequence[int]) -> None:
+        self.parent = {v: v for v in items}
+
+    def find(self, v: int) -> int:
+        while self.parent[v] != v:
+            self.parent[v] = self.parent[self.parent[v]]
+            v = self.parent[v]
+        return v
+
+    def union(self, a: int, b: int) -> bool:
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return False
+        self.parent[max(ra, rb)] = min(ra, rb)
+        return True
+
+
+def shared_counts(view_labels: Mapping[int, Sequence[int]]) -> dict[tuple[int, int], int]:
+    """Σ_label min(n_a(label), n_b(label)) for every pair a < b of views that share a label: the most
+    one-to-one inliers RANSAC can find between them (matches pair detections of the same label)."""
+    views = sorted(view_labels)
+    labels = sorted({int(lab) for v in views for lab in view_labels[v]})
+    col = {lab: j for j, lab in enumerate(labels)}
+    counts = np.zeros((len(views), len(labels)), dtype=np.int64)
+    for i, v in enumerate(views):
+        for lab in view_labels[v]:
+            counts[i, col[int(lab)]] += 1
+    share = np.minimum(counts[:, None, :], counts[None, :, :]).sum(-1)
+    rows, cols = np.nonzero(np.triu(share, 1))
+    return {(views[i], views[j]): int(share[i, j]) for i, j in zip(rows, cols, strict=True)}
+
+
+def _pair_order(pair: tuple[int, int], share: int) -> tuple[int, int, int, int]:
+    # Best-sharing first; among equals, the closer view ids (captures are usually numbered along
+    # the camera path, so near ids see the scene from near viewpoints); then by id, deterministic.
+    a, b = pair
+    return (-share, abs(b - a), a, b)
+
+
+def _neighbours(ranked: list[tuple[int, int]], share: Mapping[tuple[int, int], int], k: int) -> list:
+    """k of a view's ranked partners: the first half in rank order (best-sharing, nearest ids), the
+    rest spread evenly over the partners that share as much as the k-th ranked one. When many views
+    share equally (every view sees the whole scene) the k nearest would make a band graph whose
+    spanning tree chains the cameras through ~V/k hops, accumulating their errors; the spread
+    picks add long-range links, so few hops join any two views."""
+    if len(ranked) <= k:
+        return ranked
+    near = (k + 1) // 2
+    floor = share[ranked[k - 1]]
+    ties = [p for p in ranked[near:] if share[p] >= floor]
+    pos = np.unique(np.round(np.linspace(0, len(ties) - 1, k - near)).astype(int))
+    return ranked[:near] + [ties[i] for i in pos]
+
+
+def eligible_pairs(
+    view_labels: Mapping[int, Sequence[int]],
+    options: RansacOptions | None = None,
+    prior_views: Sequence[int] = (),
+) -> dict[tuple[int, int], int]:
+    """The pairs (a < b) that can link, with their shared-label count: those whose count reaches the
+    inlier minimum (``min_inliers_with_prior`` when both views are in ``prior_views``). Any other
+    pair would be rejected by RANSAC after its work, so it is not tried."""
+    options = options or RansacOptions()
+    with_prior = set(prior_views)
+    out = {}
+    for (a, b), n in shared_counts(view_labels).items():
+        need = options.min_inliers_with_prior if a in with_prior and b in with_prior else options.min_inliers
+        if n >= max(1, need):
+            out[(a, b)] = n
+    return out
+
+
+def select_pairs(
+    view_labels: Mapping[int, Sequence[int]],
+    options: RansacOptions | None = None,
+    prior_views: Sequence[int] = (),
+) -> list[tuple[int, int]]:
+    """The view pairs (a < b, sorted) that ``match_views`` tries first.
+
+    view_labels: view_id -> the obj_id of each of its detections. Of the ``eligible_pairs``, each
+    view keeps its ``options.max_neighbours`` best-sharing partners (ties: nearer view ids first),
+    and a maximum spanning tree of the sharing graph (by shared count, Kruskal in the same order) is
+    added, so every two views joined by eligible pairs are joined by selected ones. With
+    ``max_neighbours`` None, or at most ``max_neighbours`` + 1 views, every eligible pair is kept.
+    """
+    options = options or RansacOptions()
+    pairs = eligible_pairs(view_labels, options, prior_views)
+    k = options.max_neighbours
+    if k is None:
+        return sorted(pairs)
+    partners: dict[int, list[tuple[int, int]]] = {v: [] for v in view_labels}
+    for pair in pairs:
+        partners[pair[0]].append(pair)
+        partners[pair[1]].append(pair)
+    chosen: set[tuple[int, int]] = set()
+    for v in view_labels:
+        chosen.update(_neighbours(sorted(partners[v], key=lambda p: _pair_order(p, pairs[p])), pairs, k))
+    # The k nearest neighbours alone can split into cliques (groups of views that share more among
+    # themselves than with anyone outside); the spanning tree keeps them joined.
+    uf = _UnionFind(list(view_labels))
+    for pair in sorted(pairs, key=lambda p: _pair_order(p, pairs[p])):
+        if uf.union(*pair):
+            chosen.add(pair)
+    return sorted(chosen)
+
+
 def match_views(
     detections: Sequence[Detection],
     view_ids: Sequence[int],
@@ -222,7 +369,8 @@ def match_views(
     options: RansacOptions | None = None,
     camera_priors: Mapping[int, np.ndarray] | None = None,
 ) -> list[PairLink]:
-    """RANSAC on every unordered view pair; returns the linked pairs.
+    """RANSAC on the view pairs of ``select_pairs``, then on pairs across any split that failed pairs
+    left (see the module docstring); returns the linked pairs sorted by (view_a, view_b).
 
     camera_priors: view_id -> prior T_world_cam, for the views that have one.
     """
@@ -231,14 +379,35 @@ def match_views(
     by_view: dict[int, list[Detection]] = {v: [] for v in view_ids}
     for d in detections:
         by_view[d.view_id].append(d)
-    links = []
-    views = sorted(view_ids)
-    for i, a in enumerate(views):
-        for b in views[i + 1 :]:
-            prior = None
-            if a in camera_priors and b in camera_priors:
-                prior = invert_pose(camera_priors[a]) @ camera_priors[b]
-            link = ransac_pair(by_view[a], by_view[b], symmetries, corners, options, prior)
-            if link is not None:
-                links.append(link)
-    return links
+    view_labels = {v: [d.obj_id for d in dets] for v, dets in by_view.items()}
+    cands = {v: _candidates(dets, corners) for v, dets in by_view.items()}
+    prior_views = [v for v in view_ids if v in camera_priors]
+    links: dict[tuple[int, int], PairLink] = {}
+    uf = _UnionFind(list(view_ids))
+
+    def attempt(a: int, b: int) -> None:
+        prior = None
+        if a in camera_priors and b in camera_priors:
+            prior = invert_pose(camera_priors[a]) @ camera_priors[b]
+        link = _ransac_candidates(a, b, cands[a], cands[b], symmetries, corners, options, prior)
+        if link is not None:
+            links[(a, b)] = link
+            uf.union(a, b)
+
+    first = select_pairs(view_labels, options, prior_views)
+    for a, b in first:
+        attempt(a, b)
+    if options.max_neighbours is not None:
+        # Repair: a selected pair whose RANSAC failed may have split the linked graph where other,
+        # untried pairs would join it. Try those across the split, best-sharing first, with at most
+        # max_neighbours more tries per view, so a view that links with nobody costs O(k), not O(V).
+        pairs = eligible_pairs(view_labels, options, prior_views)
+        tried = set(first)
+        budget = dict.fromkeys(view_ids, options.max_neighbours)
+        for a, b in sorted(set(pairs) - tried, key=lambda p: _pair_order(p, pairs[p])):
+            if uf.find(a) == uf.find(b) or budget[a] == 0 or budget[b] == 0:
+                continue
+            budget[a] -= 1
+            budget[b] -= 1
+            attempt(a, b)
+    return [links[p] for p in sorted(links)]
