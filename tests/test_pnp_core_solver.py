@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from eprogdr.pnp import LMOptions, SolverOptions, gauss_newton, levenberg_marquardt, solve_pnp
@@ -48,8 +49,8 @@ def test_lm_recovers_exact_pose_from_random_starts():
 
 def test_gauss_newton_from_epnp_recovers_exact_pose():
     p = make_problems(16, 200, seed=12)
-    y0, ok = epnp_init(p.x3d, p.x2d_clean, p.w2d, p.K)
-    assert bool(ok.all())
+    y0, ok, reasons = epnp_init(p.x3d, p.x2d_clean, p.w2d, p.K)
+    assert bool(ok.all()) and reasons == ("",) * 16
     res = gauss_newton(y0, p.x3d, p.x2d_clean, p.w2d, p.K, LMOptions(num_iter=3))
     assert float(_pose_error(yvec_to_matrix(res.y), p.T_cam_obj).max()) < 1e-10
 
@@ -125,7 +126,7 @@ def test_solve_pnp_noisy_default_float32():
     assert bool((torch.linalg.eigvalsh(sol.covariance.double()) > 0).all())
     # The mode is at least as good (in cost) as EPnP's initialisation.
     delta = huber_delta(w2d, x2d)
-    y_epnp, _ = epnp_init(x3d, x2d, w2d, K)
+    y_epnp, _, _ = epnp_init(x3d, x2d, w2d, K)
     c_epnp = evaluate_cost(y_epnp, x3d, x2d, w2d, K, delta=delta)
     assert bool((sol.cost <= c_epnp * (1 + 1e-5)).all())
 
@@ -146,7 +147,7 @@ def test_differentiable_gauss_newton_step():
     p = make_problems(3, 40, seed=18)
     x2d = p.x2d.clone().requires_grad_(True)
     w2d = p.w2d.clone().requires_grad_(True)
-    y0, _ = epnp_init(p.x3d, p.x2d, p.w2d, p.K)
+    y0, _, _ = epnp_init(p.x3d, p.x2d, p.w2d, p.K)
     res = levenberg_marquardt(y0, p.x3d, x2d, w2d, p.K, LMOptions(num_iter=40))
     assert not res.y.requires_grad and res.y_plus.requires_grad
     # At the converged mode the extra step is (numerically) zero, but it carries gradients.
@@ -156,3 +157,27 @@ def test_differentiable_gauss_newton_step():
     assert bool(torch.isfinite(gw).all())
     # Moving all image points right moves the translation right: d t_x / d x2d_u > 0 in sum.
     assert float(gx[..., 0].sum()) > 0
+
+
+def test_a_failed_epnp_is_recorded_with_its_reason(monkeypatch):
+    import cv2
+
+    import eprogdr.pnp.initialization as init
+
+    p = make_problems(4, 64, seed=31)
+    real = cv2.solvePnP
+    calls = iter(range(100))
+
+    def flaky(*args, **kwargs):
+        i = next(calls)
+        if i == 1:
+            raise cv2.error("simulated failure")
+        if i == 2:
+            return False, np.zeros((3, 1)), np.zeros((3, 1))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(init.cv2, "solvePnP", flaky)
+    sol = solve_pnp(p.x3d, p.x2d, p.w2d, p.K)
+    assert sol.init_notes[0] == sol.init_notes[3] == ""
+    assert sol.init_notes[1].startswith("OpenCV EPnP raised: ") and "simulated failure" in sol.init_notes[1]
+    assert sol.init_notes[2].startswith("OpenCV EPnP reported no solution; started from the centre")

@@ -125,3 +125,26 @@ def test_batched_residuals_equal_per_factor_evaluation():
         assert np.all(out.responsibilities[n, mix.num_components :] == 0)
     assert out.residual[0, 6] == 0.0  # K = 1: ρ = 0
 
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")  # the inf − inf being tested
+def test_non_finite_mixture_terms_are_zeroed_flagged_and_reported():
+    from sceneopt.graph.estimate_report import NonFiniteTally, nonfinite_notes
+
+    rng = np.random.default_rng(3)
+    r = rng.normal(size=(3, 2, 6))
+    J = rng.normal(size=(3, 2, 6, 12))
+    log_c = np.zeros((3, 2))
+    log_c[1, 1] = np.inf  # an overflowed scale: ρ² = 2(log(γ + D) − log Σ) is inf − inf
+    out = mixture_residual(r, log_c, np.ones((3, 2), bool), "max-sum", J)
+    assert out.nonfinite.tolist() == [False, True, False]
+    assert np.isfinite(out.residual).all() and np.isfinite(out.jacobian).all()
+    assert out.residual[1, 6] == 0.0 and np.all(out.jacobian[1, 6] == 0.0)
+    tally = NonFiniteTally()
+    tally.add(out)
+    tally.add(mixture_residual(r, np.zeros((3, 2)), np.ones((3, 2), bool), "max-sum", J))
+    notes = nonfinite_notes(out, [10, 11, 12], tally)
+    assert notes == [
+        "non-finite mixture terms set to 0 in 1 of 2 evaluations (at most 1 detections at once)",
+        "non-finite mixture term set to 0 at the solution for detections [11]",
+    ]

@@ -41,12 +41,13 @@ def epnp_init(
     *,
     fraction: float = 0.2,
     min_points: int = 6,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, tuple[str, ...]]:
     """OpenCV EPnP per RoI on its top-``fraction`` points by mean weight.
 
-    x3d (B, N, 3), x2d (B, N, 2), w2d (B, N, 2), K (B, 3, 3) -> (y (B, 7), ok (B,) bool).
-    Where OpenCV fails or returns a non-finite pose, ok is False and y is the centre-based
-    translation with identity rotation (a finite pose whose cost will rank it last).
+    x3d (B, N, 3), x2d (B, N, 2), w2d (B, N, 2), K (B, 3, 3) -> (y (B, 7), ok (B,) bool, reasons:
+    B strings, '' where ok). Where OpenCV fails or returns a non-finite pose, ok is False, the
+    reason says which, and y is the centre-based translation with identity rotation (a finite
+    pose whose cost will rank it last).
     """
     idx = top_weight_indices(w2d, fraction, min_points)
     gather = idx[..., None]
@@ -57,23 +58,30 @@ def epnp_init(
     rvecs = np.zeros((B, 3))
     tvecs = np.zeros((B, 3))
     ok = np.zeros(B, dtype=bool)
+    reasons = [""] * B
     for b in range(B):
         try:
             success, rvec, tvec = cv2.solvePnP(obj[b], img[b], cams[b], None, flags=cv2.SOLVEPNP_EPNP)
-        except cv2.error:
+        except cv2.error as exc:
+            reasons[b] = f"OpenCV EPnP raised: {str(exc).strip().splitlines()[-1]}"
             continue
         if success:
             rvecs[b], tvecs[b], ok[b] = rvec[:, 0], tvec[:, 0], True
-    ok &= np.isfinite(rvecs).all(axis=1) & np.isfinite(tvecs).all(axis=1)
+        else:
+            reasons[b] = "OpenCV EPnP reported no solution"
+    finite = np.isfinite(rvecs).all(axis=1) & np.isfinite(tvecs).all(axis=1)
+    for b in np.flatnonzero(ok & ~finite):
+        reasons[b] = "OpenCV EPnP returned a non-finite pose"
+    ok &= finite
     rvecs[~ok], tvecs[~ok] = 0.0, 0.0
     rvec_t = torch.from_numpy(rvecs).to(x3d)
     q = xyzw_to_wxyz(roma.rotvec_to_unitquat(rvec_t))
     y = torch.cat([torch.from_numpy(tvecs).to(x3d), q], dim=-1)
     ok_t = torch.from_numpy(ok).to(x3d.device)
     if ok.all():
-        return y, ok_t
+        return y, ok_t, tuple(reasons)
     fallback = torch.cat([center_translation(x3d, x2d, w2d, K), _identity_quat(x3d, B)], dim=-1)
-    return torch.where(ok_t[:, None], y, fallback), ok_t
+    return torch.where(ok_t[:, None], y, fallback), ok_t, tuple(reasons)
 
 
 def center_translation(

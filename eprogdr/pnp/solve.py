@@ -57,7 +57,9 @@ class PnPSolution:
     T_cam_obj (B, 4, 4) the mode; covariance (B, 6, 6) Laplace covariance in GTSAM's Pose3 tangent
     [ω, v] (right perturbation); cost (B,) f at the mode; valid (B,) bool; reasons: B strings, ''
     where valid; y (B, 7) = [t, q_wxyz]; cov_internal (B, 6, 6) over the solver's [δt, δθ].
-    Rows with valid False hold finite values that must not be used as poses.
+    Rows with valid False hold finite values that must not be used as poses. init_notes: B strings,
+    '' where the initialisation went as asked, else what fell back (a failed EPnP, with OpenCV's
+    reason, or a non-finite initial pose replaced by the centre-based translation).
     """
 
     T_cam_obj: torch.Tensor
@@ -67,6 +69,7 @@ class PnPSolution:
     reasons: tuple[str, ...]
     y: torch.Tensor
     cov_internal: torch.Tensor
+    init_notes: tuple[str, ...] = ()
 
 
 def solve_pnp(
@@ -101,10 +104,16 @@ def solve_pnp(
         bounds_c = None if bounds is None else (bounds[0].detach().to(dt), bounds[1].detach().to(dt))
         delta = huber_delta(w2d_c, x2d_c, options.lm.relative_delta)
         cands = []
+        notes = [""] * x3d.shape[0]
         if options.use_epnp:
-            y_epnp, _ = epnp_init(
+            y_epnp, _, epnp_reasons = epnp_init(
                 x3d_c, x2d_c, w2d_c, K_c, fraction=options.epnp_fraction, min_points=options.epnp_min_points
             )
+            others = options.rslm_proposals > 0 or candidates is not None
+            fallback = "the other initial candidates competed" if others else (
+                "started from the centre-based translation, identity rotation"
+            )
+            notes = [f"{r}; {fallback}" if r else "" for r in epnp_reasons]
             cands.append(y_epnp[None])
         if options.rslm_proposals > 0:
             gen = torch.Generator(device=x3d.device).manual_seed(options.seed)
@@ -124,6 +133,8 @@ def solve_pnp(
         else:
             y0, _ = select_lowest_cost(all_cands, x3d_c, x2d_c, w2d_c, K_c, delta=delta, bounds=bounds_c,
                                        z_min=options.lm.z_min)
+        for b in torch.nonzero(~torch.isfinite(y0).all(dim=-1)).flatten().tolist():
+            notes[b] = "; ".join(filter(None, [notes[b], "non-finite initial pose: started from the centre"]))
         y0 = _finite_or_center(y0, x3d_c, x2d_c, w2d_c, K_c)
         res = levenberg_marquardt(y0, x3d_c, x2d_c, w2d_c, K_c, options.lm, delta=delta, bounds=bounds_c)
         y = _finite_or_center(res.y, x3d_c, x2d_c, w2d_c, K_c)
@@ -143,6 +154,7 @@ def solve_pnp(
         reasons=reasons,
         y=y.to(out_dtype),
         cov_internal=res.cov_internal.to(out_dtype),
+        init_notes=tuple(notes),
     )
 
 

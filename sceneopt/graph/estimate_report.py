@@ -45,6 +45,40 @@ def marginal_covariances(
     return out, notes
 
 
+@dataclass
+class NonFiniteTally:
+    """How many of a solve's mixture evaluations set a non-finite term to 0, and the most rows one
+    such evaluation had (``MixtureResidual.nonfinite``)."""
+
+    evaluations: int = 0
+    with_nonfinite: int = 0
+    most_rows: int = 0
+
+    def add(self, res: MixtureResidual) -> None:
+        self.evaluations += 1
+        n = int(np.count_nonzero(res.nonfinite))
+        if n:
+            self.with_nonfinite += 1
+            self.most_rows = max(self.most_rows, n)
+
+
+def nonfinite_notes(
+    at_solution: MixtureResidual, det_indices: Sequence[int], tally: NonFiniteTally | None = None
+) -> list[str]:
+    """Notes for the mixture terms that were set to 0 because they were not finite: during the
+    solve (``tally``) and at the solution (naming the detections)."""
+    notes = []
+    if tally is not None and tally.with_nonfinite:
+        notes.append(
+            f"non-finite mixture terms set to 0 in {tally.with_nonfinite} of {tally.evaluations} "
+            f"evaluations (at most {tally.most_rows} detections at once)"
+        )
+    bad = [int(det_indices[n]) for n in np.flatnonzero(at_solution.nonfinite)]
+    if bad:
+        notes.append(f"non-finite mixture term set to 0 at the solution for detections {bad}")
+    return notes
+
+
 def snapshot(
     iteration: int, error: float, objs: Mapping[int, np.ndarray], cams: Mapping[int, np.ndarray]
 ) -> SolverStep:

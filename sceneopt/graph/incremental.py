@@ -28,6 +28,7 @@ from sceneopt.graph.estimate_report import (
     SolveTrace,
     build_estimate,
     marginal_covariances,
+    nonfinite_notes,
     snapshot,
 )
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
@@ -287,6 +288,7 @@ class IncrementalScene:
                     return self.isam.marginalCovariance(key)
 
             covs, notes = marginal_covariances(lambda: _IsamMarginals(self._isam), keys)
+        notes += nonfinite_notes(post, [d.index for d, _, _ in self._rows])
         selected = [top_component(m) for _, m, _ in self._rows] if self.method == "robust-gaussian" else None
         rows = [
             DetectionRow(d.index, d.view_id, o, d.score, m.num_components, d.outlier_weight > 0)

@@ -22,11 +22,13 @@ from eprogdr.geometry import invert_pose, se3_log, se3_right_jacobian_inverse
 from sceneopt.graph.estimate_report import (
     DetectionPosteriors,
     DetectionRow,
+    NonFiniteTally,
     SceneStructure,
     SolvedPoses,
     SolveTrace,
     build_estimate,
     marginal_covariances,
+    nonfinite_notes,
     snapshot,
 )
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
@@ -178,16 +180,19 @@ def _solve_vectorized(
     options: SceneSolverOptions,
     history: list[SolverStep],
     terms: MixtureTerms,
+    tally: NonFiniteTally,
 ):
     nc = len(state.var_cams)
     n_obj = len(state.obj_ids)
 
     def error(X: np.ndarray) -> float:
         res = evaluate_terms(terms, X[:nc], X[nc:], method, jacobians=False)
+        tally.add(res)
         return float(res.error.sum() + sum(0.5 * r @ r for _, r, _ in _prior_terms(layout, state, X, False)))
 
     def linearize(X: np.ndarray):
         res = evaluate_terms(terms, X[:nc], X[nc:], method, jacobians=True)
+        tally.add(res)
         priors = _prior_terms(layout, state, X, True)
         system = bipartite_system(
             nc,
@@ -370,8 +375,9 @@ def solve_scene(
             SolveTrace(history, 0.0, ["no detection supports an object: nothing to optimize"]),
         )
     selected = None
+    tally = NonFiniteTally()
     if method in ("max-sum", "max") and opt.backend == "vectorized":
-        _, final_error, _, marginals = _solve_vectorized(layout, state, method, opt, history, terms)
+        _, final_error, _, marginals = _solve_vectorized(layout, state, method, opt, history, terms, tally)
     elif method in ("max-sum", "max", "robust-gaussian"):
         final_error, _, marginals = _solve_gtsam(layout, state, method, opt, history)
         if method == "robust-gaussian":
@@ -400,6 +406,7 @@ def solve_scene(
         covs, notes = marginal_covariances(marginals, state.keys)
     else:
         notes.append("covariances not computed (compute_covariances=False)")
+    notes += nonfinite_notes(post, [r.detection.index for r in layout.rows], tally)
     cams_out = {v: state.cams[v] for v in layout.cam_state}
     rows = [
         DetectionRow(

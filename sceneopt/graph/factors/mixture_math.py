@@ -52,13 +52,15 @@ def between_errors(
 @dataclass(frozen=True, eq=False)
 class MixtureResidual:
     """residual: (N, 7); jacobian: (N, 7, P) or None; error: (N,) = ½‖residual‖²;
-    responsibilities: (N, K) (0 on padding); active: (N,) index k*."""
+    responsibilities: (N, K) (0 on padding); active: (N,) index k*; nonfinite: (N,) bool, True
+    where ρ or its Jacobian row was not finite and was set to 0 (the solvers report these)."""
 
     residual: np.ndarray
     jacobian: np.ndarray | None
     error: np.ndarray
     responsibilities: np.ndarray
     active: np.ndarray
+    nonfinite: np.ndarray
 
 
 def mixture_residual(
@@ -92,7 +94,10 @@ def mixture_residual(
         rho2 = np.where(n_valid > 1, rho2, 0.0)
     else:
         rho2 = np.maximum(2.0 * (logc_max - log_c[rows, active]), 0.0)
-    rho2 = np.where(np.isfinite(rho2), rho2, 0.0)
+    # A non-finite ρ (overflowing log-scales) would poison the whole solve: it is set to 0 (the
+    # detection keeps its r_{k*} term) and flagged, so the solver can say so in its notes.
+    nonfinite = ~np.isfinite(rho2)
+    rho2 = np.where(nonfinite, 0.0, rho2)
     rho = np.sqrt(rho2)
     residual = np.concatenate([r_star, rho[:, None]], axis=1)
     error = 0.5 * (s_star + rho2)
@@ -108,8 +113,10 @@ def mixture_residual(
             num = g_star - np.einsum("nk,nkp->np", resp, g)
             with np.errstate(divide="ignore", invalid="ignore"):
                 jr = np.where(rho[:, None] > 1e-12, -num / rho[:, None], 0.0)
-            jac[:, 6] = np.where(np.isfinite(jr), jr, 0.0)
-    return MixtureResidual(residual, jac, error, resp, active)
+            bad_row = ~np.isfinite(jr).all(axis=1)
+            nonfinite = nonfinite | bad_row
+            jac[:, 6] = np.where(bad_row[:, None], 0.0, jr)
+    return MixtureResidual(residual, jac, error, resp, active, nonfinite)
 
 
 def whiten(e: np.ndarray, sqrt_info: np.ndarray) -> np.ndarray:
