@@ -16,7 +16,7 @@ from eprogdr.errors import InputError
 from eprogdr.simulate import SimulatorConfig, simulate_distributions
 from sceneopt.graph.solver import solve_scene
 from sceneopt.pipeline import PipelineOptions, build_problems, optimize_scenes
-from tests.test_sceneopt_frontend_data import make_dataset
+from tests.sceneopt_fixtures import make_dataset
 
 
 def _renumber(problem, new_id):

@@ -24,7 +24,7 @@ from sceneopt.pipeline import (
     object_geometry,
     optimize_scenes,
 )
-from tests.test_sceneopt_frontend_data import FakeDataset, make_dataset, make_scene, models, table_objects
+from tests.sceneopt_fixtures import FakeDataset, make_dataset, make_scene, models, table_objects
 
 
 def _exact(ds):

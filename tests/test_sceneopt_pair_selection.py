@@ -27,7 +27,7 @@ from sceneopt.frontend.ransac import (
     shared_counts,
 )
 from sceneopt.pipeline import PipelineOptions, build_problems, object_geometry, optimize_scenes
-from tests.test_sceneopt_frontend_data import make_dataset, models
+from tests.sceneopt_fixtures import make_dataset, models
 
 
 def _n_components(views, pairs) -> int:

@@ -17,7 +17,7 @@ from eprogdr.simulate import (
     simulate_distributions,
 )
 from sceneopt.frontend.symmetric_distance import symmetric_distance
-from tests.test_sceneopt_frontend_data import make_dataset, models
+from tests.sceneopt_fixtures import make_dataset, models
 
 
 def _gt_lookup(ds):

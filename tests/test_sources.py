@@ -15,7 +15,7 @@ from eprogdr.errors import InputError
 from eprogdr.simulate import Simulator, SimulatorConfig, simulate_distributions
 from eprogdr.sources import DistributionFile, DistributionSource
 from sceneopt.pipeline import build_problems, distributions_from_source, optimize_scenes
-from tests.test_sceneopt_frontend_data import make_dataset
+from tests.sceneopt_fixtures import make_dataset
 
 
 def _records(ds):
