@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from eprogdr.detector.cli import detect_command, train_detector_command
 from eprogdr.estimator.cli import predict_command
 from eprogdr.metrics.cli import eval_command, gt_results_command
 from eprogdr.synth.cli import synth_command
@@ -17,6 +18,8 @@ app.command("eval")(eval_command)
 app.command("gt-results")(gt_results_command)
 app.command("train")(train_command)
 app.command("predict")(predict_command)
+app.command("train-detector")(train_detector_command)
+app.command("detect")(detect_command)
 
 if __name__ == "__main__":
     app()

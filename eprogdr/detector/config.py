@@ -1,0 +1,174 @@
+"""Detector configuration: frozen dataclasses, loadable from YAML/JSON, written resolved into every run.
+
+A file holds any subset of ``network``, ``data``, ``optim``, ``losses`` and the top-level fields of
+:class:`DetectorTrainConfig`; unknown keys are refused with their path in the file (``data.flip_prob``),
+by the same loader as the estimator's training config (``eprogdr.train.config``). No torch import.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from eprogdr.errors import InputError
+from eprogdr.text_files import load_mapping
+from eprogdr.train.config import OptimConfig, _build, config_to_dict
+
+
+def _positive_int(obj: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise InputError(f"expected a positive integer, got {v!r}", field=name)
+
+
+def _unit_interval(obj: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+            raise InputError(f"expected a number in [0, 1], got {v!r}", field=name)
+
+
+@dataclass(frozen=True)
+class DetectorNetConfig:
+    """The CenterNet-style network (Zhou et al. 2019, "Objects as Points").
+
+    backbone: a timm model name, built with ``features_only``; its levels at ``output_stride`` and
+    coarser are fused top-down (1x1 laterals, nearest upsampling, sum) into one map at ``output_stride``
+    (4 or 8 px of the network input), where three heads predict class heatmaps, box size and sub-pixel
+    centre offset. pretrained: timm's ImageNet weights (they must be downloaded or cached; the shipped
+    demo detector is trained from scratch). neck_channels / head_channels: widths of the fused map and of
+    the heads' hidden 3x3 convolution.
+    """
+
+    backbone: str = "regnetx_002"
+    pretrained: bool = False
+    output_stride: int = 8
+    neck_channels: int = 64
+    head_channels: int = 64
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.backbone, str) or not self.backbone:
+            raise InputError(f"expected a timm model name, got {self.backbone!r}", field="backbone")
+        if self.output_stride not in (4, 8):
+            raise InputError(f"expected 4 or 8, got {self.output_stride!r}", field="output_stride")
+        _positive_int(self, "neck_channels", "head_channels")
+
+
+@dataclass(frozen=True)
+class DetectorDataConfig:
+    """Network input and training augmentation.
+
+    input_width / input_height: network input in pixels (multiples of the output stride); an image is
+    resized to fit inside it keeping its aspect ratio (letterbox, padded right and bottom).
+    min_visib_fract: training instances need at least this visible fraction (``scene_gt_info.json``);
+    their boxes are ``bbox_visib``. min_box_px: boxes smaller than this (input pixels, after
+    augmentation and clipping) are dropped. color_aug_prob: chance of the colour chain
+    (``eprogdr.data.augment``). flip_prob: horizontal flip. scale_jitter / shift_jitter: the image is
+    scaled by a factor in [1 - scale_jitter, 1 + scale_jitter] and shifted by up to shift_jitter of the
+    input size (training only).
+    """
+
+    input_width: int = 320
+    input_height: int = 240
+    min_visib_fract: float = 0.1
+    min_box_px: float = 4.0
+    color_aug_prob: float = 0.8
+    flip_prob: float = 0.5
+    scale_jitter: float = 0.25
+    shift_jitter: float = 0.1
+
+    def __post_init__(self) -> None:
+        _positive_int(self, "input_width", "input_height")
+        _unit_interval(self, "min_visib_fract", "color_aug_prob", "flip_prob", "shift_jitter")
+        if not 0.0 <= self.scale_jitter < 1.0:
+            raise InputError(f"expected a number in [0, 1), got {self.scale_jitter!r}", field="scale_jitter")
+        if not self.min_box_px >= 0:
+            raise InputError(f"expected a number >= 0, got {self.min_box_px!r}", field="min_box_px")
+
+
+@dataclass(frozen=True)
+class DetectorLossWeights:
+    """CenterNet's weights: focal heatmap loss 1, size L1 0.1, offset L1 1."""
+
+    heatmap: float = 1.0
+    size: float = 0.1
+    offset: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("heatmap", "size", "offset"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+                raise InputError(f"expected a number >= 0, got {v!r}", field=name)
+
+
+@dataclass(frozen=True)
+class DetectorTrainConfig:
+    """A detector training run (``eprogdr train-detector``).
+
+    batch_size: the global batch (split over ``torchrun`` processes). optim: learning rate, weight decay,
+    warm-up and flat-and-anneal schedule (``eprogdr.train.schedule``); optimizer: a timm optimizer name.
+    val_scenes: the last ``val_scenes`` scene ids of the split are held out; validation runs the detector
+    with the default ``DetectorOptions`` on at most ``val_max_images`` of their images and reports
+    recall at IoU ``val_iou`` (the metric of ``best.pt``) and precision. patience: stop after this many
+    validations without a better recall (0: never). num_workers: data-loader processes. threads: torch
+    intra-op threads per process (0: torch's default). time_limit_min: stop (with a checkpoint) after this
+    many minutes of training in one invocation, 0 = none. object_ids: the classes (default: every model).
+    """
+
+    network: DetectorNetConfig = DetectorNetConfig()
+    data: DetectorDataConfig = DetectorDataConfig()
+    optim: OptimConfig = OptimConfig(lr=2e-3, weight_decay=1e-4, warmup_steps=100, anneal_point=0.6)
+    losses: DetectorLossWeights = DetectorLossWeights()
+    optimizer: str = "adamw"
+    batch_size: int = 16
+    max_steps: int = 3000
+    val_every: int = 250
+    checkpoint_every: int = 100
+    log_every: int = 20
+    patience: int = 0
+    split: str = "train_pbr"
+    val_scenes: int = 2
+    val_max_images: int = 64
+    val_iou: float = 0.5
+    num_workers: int = 1
+    threads: int = 0
+    seed: int = 0
+    time_limit_min: float = 0.0
+    object_ids: tuple[int, ...] | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        _positive_int(self, "batch_size", "max_steps", "val_every", "checkpoint_every", "log_every")
+        _positive_int(self, "val_max_images")
+        _positive_int(self, "val_scenes")
+        for name in ("patience", "num_workers", "threads", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise InputError(f"expected an integer >= 0, got {v!r}", field=name)
+        if not 0.0 < self.val_iou <= 1.0:
+            raise InputError(f"expected a number in (0, 1], got {self.val_iou!r}", field="val_iou")
+        if not self.time_limit_min >= 0:
+            raise InputError(f"expected a number >= 0, got {self.time_limit_min!r}", field="time_limit_min")
+        s = self.network.output_stride
+        for name in ("input_width", "input_height"):
+            if getattr(self.data, name) % s:
+                raise InputError(
+                    f"expected a multiple of the output stride {s}, got {getattr(self.data, name)}",
+                    field=f"data.{name}",
+                )
+
+
+def detector_config_from_mapping(data: dict[str, Any], path: Path | None = None) -> DetectorTrainConfig:
+    return _build(DetectorTrainConfig, data, "", path)
+
+
+def load_detector_config(path: str | Path) -> DetectorTrainConfig:
+    """A :class:`DetectorTrainConfig` from a YAML or JSON file (defaults for what it leaves out)."""
+    path = Path(path)
+    return detector_config_from_mapping(load_mapping(path, "detector training config"), path)
+
+
+def detector_config_to_dict(config: DetectorTrainConfig) -> dict[str, Any]:
+    """Plain YAML/JSON-able mapping that :func:`detector_config_from_mapping` reads back."""
+    return config_to_dict(config)

@@ -1,0 +1,246 @@
+"""``Detector``: an RGB image → 2D detections of the checkpoint's objects (``eprogdr.bop.detections``).
+
+Per image: letterbox to the network input (aspect kept, ``cv2.INTER_AREA``), one forward, CenterNet
+decoding (``eprogdr.detector.targets.decode``), boxes mapped back to the original image's pixels and
+clipped to it. ``Detection.score`` is the heatmap peak probability in [0, 1]; ``Detection.time`` the
+seconds this image took (preprocessing, network and decoding). Device-agnostic.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from eprogdr.bop.detections import Detection
+from eprogdr.detector.config import DetectorNetConfig, detector_config_from_mapping
+from eprogdr.detector.model import CenterNet
+from eprogdr.detector.targets import decode, letterbox
+from eprogdr.errors import InputError
+from eprogdr.train.checkpoint import load_checkpoint, save_checkpoint
+
+DEMO = "demo"
+"""Name of the shipped detector of the built-in demo objects (``eprogdr/checkpoints/demo_detector.pt``)."""
+_PACKAGED = {DEMO: "demo_detector.pt"}
+KIND = "detector"
+"""The ``kind`` field of a detector checkpoint (estimator checkpoints have none)."""
+
+
+@dataclass(frozen=True)
+class DetectorOptions:
+    """Inference settings.
+
+    score_threshold: detections below it are dropped. max_detections: per image (the best scores).
+    top_k_per_object: at most this many detections of one object per image (instances of the same
+    object in one image need it above 1). peak_kernel: the max-pool window of CenterNet's peak NMS
+    (odd, cells). nms_iou: also a per-object box NMS at this IoU (None: peaks only).
+    """
+
+    score_threshold: float = 0.3
+    max_detections: int = 100
+    top_k_per_object: int = 10
+    peak_kernel: int = 3
+    nms_iou: float | None = 0.6
+
+    def __post_init__(self) -> None:
+        v = self.score_threshold
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+            raise InputError(f"expected a number in [0, 1], got {v!r}", field="score_threshold")
+        for name in ("max_detections", "top_k_per_object", "peak_kernel"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"expected an integer >= 1, got {v!r}", field=name)
+        if self.peak_kernel % 2 == 0:
+            raise InputError(f"expected an odd window, got {self.peak_kernel}", field="peak_kernel")
+        v = self.nms_iou
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 < v <= 1.0):
+            raise InputError(f"expected None or a number in (0, 1], got {v!r}", field="nms_iou")
+
+
+def resolve_checkpoint(path_or_name: str | Path) -> Path:
+    """A checkpoint path, or the packaged file of a shipped name (``"demo"``)."""
+    if isinstance(path_or_name, str) and path_or_name in _PACKAGED:
+        return Path(str(resources.files("eprogdr.checkpoints") / _PACKAGED[path_or_name]))
+    return Path(path_or_name)
+
+
+def check_image(image: np.ndarray) -> np.ndarray:
+    """The image as an (H, W, 3) uint8 array, or an InputError naming ``image``."""
+    if not isinstance(image, np.ndarray):
+        raise InputError(
+            f"expected an (H, W, 3) uint8 RGB numpy array, got {type(image).__name__}", field="image"
+        )
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InputError(
+            f"expected an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}", field="image"
+        )
+    if image.shape[0] < 2 or image.shape[1] < 2:
+        raise InputError(f"expected an image of at least 2x2 pixels, got {image.shape}", field="image")
+    return image
+
+
+class Detector:
+    """The built-in 2D detector. Build it with :meth:`from_checkpoint`."""
+
+    obj_ids: tuple[int, ...]
+
+    def __init__(
+        self,
+        model: CenterNet,
+        obj_ids: Sequence[int],
+        input_wh: tuple[int, int],
+        options: DetectorOptions | None = None,
+        device: str | torch.device = "cpu",
+    ):
+        self.device = torch.device(device)
+        self.model = model.eval().to(self.device)
+        self.obj_ids = tuple(int(o) for o in obj_ids)
+        if len(self.obj_ids) != model.num_classes:
+            raise InputError(
+                f"{len(self.obj_ids)} object ids for a network of {model.num_classes} classes",
+                field="obj_ids",
+            )
+        self.input_wh = (int(input_wh[0]), int(input_wh[1]))
+        self.options = options or DetectorOptions()
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path_or_name: str | Path,
+        *,
+        device: str | torch.device | None = None,
+        options: DetectorOptions | None = None,
+    ) -> Detector:
+        """Load a ``train-detector`` checkpoint (``best.pt``/``last.pt``), an exported one, or ``"demo"``.
+
+        device: default CUDA when available, else CPU. Float16 weights are loaded as float32.
+        """
+        path = resolve_checkpoint(path_or_name)
+        if path_or_name == DEMO and not path.is_file():
+            raise InputError(
+                "the demo detector is not installed (eprogdr/checkpoints/demo_detector.pt)", path=path
+            )
+        ckpt = load_checkpoint(path)
+        if ckpt.get("kind") != KIND:
+            raise InputError(
+                f"not a detector checkpoint (kind {ckpt.get('kind')!r}, expected {KIND!r}; an estimator "
+                "checkpoint goes to Estimator.from_checkpoint)",
+                path=path,
+            )
+        try:
+            config = detector_config_from_mapping(ckpt["config"])
+            obj_ids = [int(o) for o in ckpt["obj_ids"]]
+            state = ckpt["model"]
+        except (KeyError, TypeError) as e:
+            raise InputError(f"checkpoint lacks the detector's fields ({e})", path=path) from None
+        except InputError as e:
+            raise InputError(f"its config is invalid ({e})", path=path) from None
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        # an inference copy: nothing to download, whatever the training config said
+        net_config = DetectorNetConfig(**{**vars(config.network), "pretrained": False})
+        model = CenterNet(net_config, len(obj_ids))
+        try:
+            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+        except RuntimeError as e:
+            raise InputError(
+                f"weights do not fit the network of its config ({str(e).splitlines()[0]})", path=path
+            ) from None
+        return cls(model, obj_ids, (config.data.input_width, config.data.input_height), options, device)
+
+    def check_objects(self, obj_ids: Sequence[int], where: str | Path | None = None) -> None:
+        """Refuse a detector with objects that are not among ``obj_ids`` (e.g. a dataset's models)."""
+        unknown = sorted(set(self.obj_ids) - {int(o) for o in obj_ids})
+        if unknown:
+            raise InputError(
+                f"the detector was trained for objects {sorted(self.obj_ids)}; objects {unknown} are not "
+                f"among the models {sorted(int(o) for o in obj_ids)}",
+                path=where,
+            )
+
+    def _prepare(self, image: np.ndarray):
+        H, W = image.shape[:2]
+        tf, (rw, rh) = letterbox((W, H), self.input_wh)
+        small = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA) if (rw, rh) != (W, H) else image
+        canvas = np.zeros((self.input_wh[1], self.input_wh[0], 3), np.uint8)
+        canvas[:rh, :rw] = small
+        return tf, torch.from_numpy(canvas).permute(2, 0, 1)
+
+    @torch.no_grad()
+    def detect_many(
+        self, images: Sequence[np.ndarray], ids: Sequence[tuple[int, int]] | None = None
+    ) -> list[list[Detection]]:
+        """:meth:`detect` of several images in one forward; ``ids``: (scene_id, im_id) per image.
+
+        ``time`` of each detection is the batch's seconds over the number of images.
+        """
+        t0 = time.perf_counter()
+        images = [check_image(im) for im in images]
+        ids = list(ids) if ids is not None else [(0, 0)] * len(images)
+        if len(ids) != len(images):
+            raise InputError(f"{len(ids)} ids for {len(images)} images", field="ids")
+        if not images:
+            return []
+        prepared = [self._prepare(im) for im in images]
+        x = torch.stack([p[1] for p in prepared]).to(self.device).float() / 255.0
+        out = self.model(x)
+        o = self.options
+        raw = decode(
+            torch.sigmoid(out.heatmap.float()),
+            out.size.float(),
+            out.offset.float(),
+            self.model.config.output_stride,
+            score_threshold=o.score_threshold,
+            max_detections=o.max_detections,
+            top_k_per_object=o.top_k_per_object,
+            peak_kernel=o.peak_kernel,
+            nms_iou=o.nms_iou,
+        )
+        seconds = (time.perf_counter() - t0) / len(images)
+        results = []
+        for (tf, _), r, im, (scene_id, im_id) in zip(prepared, raw, images, ids, strict=True):
+            H, W = im.shape[:2]
+            xyxy = tf.boxes_to_image(r.boxes.cpu().numpy())
+            xyxy[:, [0, 2]] = xyxy[:, [0, 2]].clip(0, W)
+            xyxy[:, [1, 3]] = xyxy[:, [1, 3]].clip(0, H)
+            dets = []
+            for (x0, y0, x1, y1), s, c in zip(
+                xyxy, r.scores.cpu().tolist(), r.classes.cpu().tolist(), strict=True
+            ):
+                if x1 - x0 <= 0 or y1 - y0 <= 0:
+                    continue
+                dets.append(
+                    Detection(
+                        int(scene_id),
+                        int(im_id),
+                        self.obj_ids[int(c)],
+                        (float(x0), float(y0), float(x1 - x0), float(y1 - y0)),
+                        float(min(max(s, 0.0), 1.0)),
+                        seconds,
+                    )
+                )
+            results.append(dets)
+        return results
+
+    def detect(self, image: np.ndarray, *, scene_id: int = 0, im_id: int = 0) -> list[Detection]:
+        """Detections of one (H, W, 3) uint8 RGB image, best score first; boxes in its pixels."""
+        return self.detect_many([image], [(scene_id, im_id)])[0]
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) -> None:
+    """A weights-only inference checkpoint of a ``train-detector`` checkpoint (float16 by default)."""
+    ckpt = load_checkpoint(src)
+    if ckpt.get("kind") != KIND:
+        raise InputError(f"not a detector checkpoint (kind {ckpt.get('kind')!r})", path=src)
+    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    keep = ("kind", "config", "obj_ids", "step", "best", "train_seconds", "train_images_per_s")
+    save_checkpoint(dst, {**{k: ckpt[k] for k in keep if k in ckpt}, "model": model})
+
+
+__all__ = ["DEMO", "Detector", "DetectorOptions", "check_image", "export_checkpoint", "resolve_checkpoint"]
