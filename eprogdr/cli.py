@@ -1,11 +1,11 @@
-"""The ``eprogdr`` command line: ``synth``, ``eval``, ``gt-results``, ``train``, ``predict``."""
+"""The ``eprogdr`` command line: ``synth``, ``eval``, ``gt-results``, ``train``, ``predict``, ``export``."""
 
 from __future__ import annotations
 
 import typer
 
 from eprogdr.detector.cli import detect_command, train_detector_command
-from eprogdr.estimator.cli import predict_command
+from eprogdr.estimator.cli import export_command, predict_command
 from eprogdr.metrics.cli import eval_command, gt_results_command
 from eprogdr.synth.cli import synth_command
 from eprogdr.train.cli import train_command
@@ -20,6 +20,7 @@ app.command("train")(train_command)
 app.command("predict")(predict_command)
 app.command("train-detector")(train_detector_command)
 app.command("detect")(detect_command)
+app.command("export")(export_command)
 
 if __name__ == "__main__":
     app()

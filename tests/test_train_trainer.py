@@ -216,3 +216,19 @@ def test_torchrun_trains_with_two_cpu_processes(tiny_train_dataset, tmp_path):
     summary = yaml.safe_load((out / "summary.json").read_text())
     assert summary["world_size"] == 2
     assert len((out / "metrics.jsonl").read_text().splitlines()) >= 4  # rank 0 alone writes the log
+
+
+def test_the_documented_training_script_runs_on_the_tiny_config(tiny_train_dataset, tmp_path):
+    from eprogdr.estimator import Estimator
+
+    script = TINY_CONFIG.parents[1] / "examples" / "train_estimator.sh"
+    out = tmp_path / "model.pt"
+    args = [str(TINY_CONFIG), str(tiny_train_dataset), str(tmp_path / "run"), str(out)]
+    proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    est = Estimator.from_checkpoint(out, device="cpu")
+    assert est.obj_ids == (1, 3, 5, 6)
+    ck = load_checkpoint(out)
+    assert "optimizer" not in ck and all(v.dtype == torch.float16 for v in ck["model"].values()
+                                         if v.is_floating_point())

@@ -102,3 +102,20 @@ def predict_command(
             markup=False,
             highlight=False,
         )
+
+
+def export_command(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint (a run's best.pt)."),
+    out: Path = typer.Option(..., "--out", help="Inference checkpoint to write (.pt)."),
+    full_precision: bool = typer.Option(False, "--float32", help="Keep float32 weights (default float16)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+) -> None:
+    """Write a weights-only inference checkpoint (no optimizer state; float16 weights by default)."""
+    from eprogdr.estimator.estimator import export_checkpoint
+
+    try:
+        check_output(out, inputs={"--checkpoint": checkpoint}, overwrite=overwrite)
+        export_checkpoint(checkpoint, out, half=not full_precision)
+    except InputError as err:
+        raise _fail(err) from None
+    Console().print(f"{out} ({out.stat().st_size / 2**20:.1f} MiB)", markup=False, highlight=False)

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Train EPRO-GDR (phase 1, then phase 2 from phase 1's best checkpoint) and export the inference checkpoint.
+#
+#   examples/train_estimator.sh CONFIG DATASET RUN_DIR OUT_CKPT
+#
+# CONFIG: a training config (configs/demo.yaml for the demo model, configs/tiny.yaml for a smoke run);
+# DATASET: a BOP dataset with a train_pbr split (e.g. made by `eprogdr synth DATASET --split train_pbr ...`);
+# RUN_DIR: receives phase1/ and phase2/ run folders (resumed if they exist); OUT_CKPT: the exported model.
+# Multi-process: prefix the train commands with `torchrun --nproc_per_node N -m eprogdr.cli` (docs/training.md).
+set -euo pipefail
+if [ $# -ne 4 ]; then
+    echo "usage: $0 CONFIG DATASET RUN_DIR OUT_CKPT" >&2
+    exit 2
+fi
+config=$1 dataset=$2 run=$3 out=$4
+bin=$(dirname "$0")/../.venv/bin
+eprogdr=$bin/eprogdr
+[ -x "$eprogdr" ] || eprogdr=eprogdr
+
+resume() { [ -f "$1/last.pt" ] && echo --resume || true; }
+"$eprogdr" train --config "$config" --dataset "$dataset" --phase 1 --out "$run/phase1" $(resume "$run/phase1")
+"$eprogdr" train --config "$config" --dataset "$dataset" --phase 2 --init "$run/phase1/best.pt" \
+    --out "$run/phase2" $(resume "$run/phase2")
+"$eprogdr" export --checkpoint "$run/phase2/best.pt" --out "$out" --overwrite
