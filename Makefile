@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# `sceneopt demo`: a fresh scene rendered, detected, estimated, optimized and scored (demo_out/run/).
 demo: $(STAMP)
 	bash examples/demo.sh $(DEMO)
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The built-in demo, end to end on synthetic data (run by `make demo`):
+# Multi-view fusion of simulated pose distributions, end to end on synthetic data (no network):
 #  1. render a small multi-view BOP dataset of the demo objects;
 #  2. score its ground truth (must be AR = 1.0: the data and the metrics agree);
 #  3. simulate ambiguous single-view pose distributions for every detection;

@@ -169,7 +169,7 @@ def run_command(
 def demo_command(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder (replaced if it holds a demo)."),
     open_viewer: bool = typer.Option(False, "--open", help="Open the recording in the rerun viewer."),
-    seed: int = typer.Option(7, "--seed", help="Scene seed (training used 100, the benchmark 9001)."),
+    seed: int = typer.Option(14, "--seed", help="Scene seed (sceneopt.demo.DEFAULT_SEED; not 100 or 9001)."),
     views: int = typer.Option(5, "--views"),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),

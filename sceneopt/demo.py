@@ -21,8 +21,10 @@ from eprogdr.errors import InputError
 from sceneopt.runner import Progress, RunOptions, RunResult, run
 
 MARKER = ".sceneopt-demo"
-DEFAULT_SEED = 7
-"""The demo scene's seed: neither the training data's (100) nor the benchmark's held-out scenes' (9001)."""
+DEFAULT_SEED = 14
+"""The demo scene's seed: neither the training data's (100) nor the benchmark's held-out scenes' (9001).
+With the six built-in objects it lays out every one of them, two mugs among them, each with its handle
+turned away from (hidden in) one view and seen in the others."""
 
 
 def prepare_demo_folder(out: Path) -> None:

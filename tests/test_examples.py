@@ -27,9 +27,19 @@ def test_fuse_scene_example(tmp_path):
     assert (tmp_path / "scene.json").is_file() and (tmp_path / "scene.rrd").is_file()
 
 
-def test_demo_script(tmp_path):
+def test_demo_script(tmp_path, tiny_checkpoints):
+    # `make demo`'s script, with the tiny checkpoints and ground-truth boxes in place of the shipped ones.
     env = {**os.environ, "BIN": str(Path(sys.executable).parent), "COLUMNS": "120"}
-    stdout = _run(["bash", "examples/demo.sh", str(tmp_path)], env=env)
+    args = ["--estimator", str(tiny_checkpoints["phase2"]), "--detector", "gt", "--views", "3",
+            "--width", "320", "--height", "240", "--samples", "32"]
+    stdout = _run(["bash", "examples/demo.sh", str(tmp_path / "demo"), *args], env=env)
+    assert "single-view vs multi-view (BOP19)" in stdout
+    assert "Open the scene with:" in stdout and (tmp_path / "demo" / "run" / "scene.rrd").is_file()
+
+
+def test_simulated_fusion_script(tmp_path):
+    env = {**os.environ, "BIN": str(Path(sys.executable).parent), "COLUMNS": "120"}
+    stdout = _run(["bash", "examples/simulated_fusion.sh", str(tmp_path)], env=env)
     # The ground truth scores 1.0 (printed first); then the fused scene's table.
     assert "== ground truth as results ==" in stdout and "== multi-view fusion" in stdout
     assert (tmp_path / "sceneopt" / "results.csv").is_file() and (
@@ -44,3 +54,39 @@ def test_demo_script(tmp_path):
     single = json.loads((tmp_path / "single_view_scores.json").read_text())["bop19_average_recall"]
     fused = json.loads((tmp_path / "sceneopt_scores.json").read_text())["bop19_average_recall"]
     assert fused > single
+
+
+# The examples of the whole job, with the tiny checkpoints (the shipped ones are their default).
+def _tiny(tiny_checkpoints) -> list[str]:
+    return ["--estimator", str(tiny_checkpoints["phase2"]), "--samples", "32"]
+
+
+def test_estimate_one_image_example(tmp_path, tiny_checkpoints):
+    stdout = _run([sys.executable, "examples/estimate_one_image.py", str(tmp_path), *_tiny(tiny_checkpoints),
+                   "--width", "320", "--height", "240"])
+    assert "from the ground truth" in stdout and (tmp_path / "one_image.npz").is_file()
+
+
+def test_scene_from_images_example(tmp_path, tiny_checkpoints):
+    stdout = _run([sys.executable, "examples/scene_from_images.py", str(tmp_path), *_tiny(tiny_checkpoints),
+                   "--detector", "gt"])
+    assert (tmp_path / "images" / "cameras.json").is_file()
+    assert (tmp_path / "run" / "sceneopt_run.json").is_file()
+    assert "object 0: obj" in stdout and "seconds:" in stdout
+
+
+def test_incremental_views_example(tmp_path, tiny_checkpoints):
+    stdout = _run([sys.executable, "examples/incremental_views.py", str(tmp_path), *_tiny(tiny_checkpoints)])
+    assert [line.split(":")[0] for line in stdout.splitlines() if line.startswith("after view")] == [
+        f"after view {i}" for i in range(4)
+    ]
+
+
+def test_visualize_result_example(tmp_path, tiny_checkpoints):
+    stdout = _run([sys.executable, "examples/visualize_result.py", str(tmp_path), *_tiny(tiny_checkpoints),
+                   "--detector", "gt", "--samples-shown", "8"])
+    from rerun.chunk import RrdReader
+
+    assert "open it with" in stdout
+    entities = set(RrdReader(tmp_path / "scene.rrd").store().schema().entity_paths())
+    assert "/scene_000000/world/cameras/view_000000/pinhole/boxes" in entities
