@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -232,3 +233,17 @@ def test_recording_is_strict_rerun_clean(gt_run, scene_dir, ckpt, tmp_path):
     assert np.isfinite(
         json.loads((tmp_path / "o" / "scores.json").read_text())["multi-view"]["bop19_average_recall"]
     )
+
+
+def test_the_built_in_detector_path(scene_dir, ckpt, tiny_train_dataset, tmp_path):
+    from eprogdr.detector.config import load_detector_config
+    from eprogdr.detector.trainer import train_detector
+
+    repo = Path(__file__).resolve().parents[1]
+    cfg = load_detector_config(repo / "configs" / "detector_tiny.yaml")
+    train_detector(cfg, tiny_train_dataset, tmp_path / "det")
+    out = tmp_path / "o"
+    r = _run(scene_dir, "--estimator", ckpt, "--detector", tmp_path / "det" / "best.pt", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert "3 images, " in r.output and (out / MANIFEST).is_file()
+    assert read_detections_json(out / "detections.json") is not None
