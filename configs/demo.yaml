@@ -2,10 +2,11 @@
 # 2-core CPU. GDRNPP/EPRO-GDR's published settings except where a CPU forces smaller numbers: a small
 # backbone and 128/32 crops instead of convnext_base at 256/64, batch 32 instead of 48/72, short
 # warm-ups for a few thousand steps instead of 40 epochs.
-network: {backbone: convnext_atto, input_res: 128, output_res: 32, head_channels: 128, pnp_channels: 128}
+network: {backbone: convnext_atto, input_res: 128, output_res: 32, head_channels: 128, pnp_channels: 128,
+          backbone_kwargs: {ls_init_value: 1.0}}
 phase1:
   batch_size: 32
-  max_steps: 1000
+  max_steps: 800
   optim: {warmup_steps: 100}
   val_every: 100
   patience: 4
@@ -13,7 +14,7 @@ phase1:
   log_every: 10
 phase2:
   batch_size: 32
-  max_steps: 300
+  max_steps: 250
   optim: {warmup_steps: 40}
   val_every: 50
   patience: 4

@@ -82,3 +82,26 @@ def test_bad_network_configs_are_refused(changes, field):
     base = dict(backbone="resnet18", input_res=64, output_res=16, head_channels=32, pnp_channels=32)
     with pytest.raises(InputError, match=field):
         NetworkConfig(**{**base, **changes})
+
+
+def test_backbone_arguments_reach_timm_and_bad_ones_are_named():
+    cfg = NetworkConfig(
+        backbone="convnext_atto",
+        input_res=64,
+        output_res=16,
+        head_channels=32,
+        pnp_channels=32,
+        backbone_kwargs={"ls_init_value": 1.0},
+    )
+    net = EProGDR(cfg, np.zeros((1, 3)), np.ones((1, 3)))
+    assert float(net.backbone.stages_0.blocks[0].gamma.detach().mean()) == 1.0
+    bad = NetworkConfig(
+        backbone="resnet18",
+        input_res=64,
+        output_res=16,
+        head_channels=32,
+        pnp_channels=32,
+        backbone_kwargs={"no_such_argument": 1},
+    )
+    with pytest.raises(InputError, match="network.backbone: timm cannot build 'resnet18'"):
+        EProGDR(bad, np.zeros((1, 3)), np.ones((1, 3)))

@@ -20,6 +20,7 @@ import timm
 import torch
 from torch import nn
 
+from eprogdr.errors import InputError
 from eprogdr.net.config import NetworkConfig
 from eprogdr.net.geometry_head import GeometryHead, HeadOutput
 from eprogdr.net.patch_pnp import PatchPnP
@@ -58,9 +59,19 @@ class EProGDR(nn.Module):
         """bbox_min, bbox_size: (C, 3) metres, one row per class (the checkpoint's object order)."""
         super().__init__()
         self.config = config
-        self.backbone = timm.create_model(
-            config.backbone, pretrained=config.pretrained, features_only=True, out_indices=(-1,)
-        )
+        try:
+            self.backbone = timm.create_model(
+                config.backbone,
+                pretrained=config.pretrained,
+                features_only=True,
+                out_indices=(-1,),
+                **config.backbone_kwargs,
+            )
+        except (RuntimeError, TypeError) as e:
+            raise InputError(
+                f"timm cannot build {config.backbone!r} with {config.backbone_kwargs}: {e}",
+                field="network.backbone",
+            ) from None
         c_feat = self.backbone.feature_info.channels()[-1]
         num_classes = len(bbox_min)
         self.head = GeometryHead(c_feat, config.head_channels, num_classes)
