@@ -35,6 +35,7 @@ def test_the_block_is_found():
         ["eprogdr", "eval"],
         ["sceneopt", "simulate"],
         ["sceneopt", "optimize"],
+        ["sceneopt", "run"],
         ["sceneopt", "view"],
     ]
 
@@ -52,3 +53,4 @@ def test_readme_commands_run_as_written(tmp_path):
         r = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, f"{cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
     assert (tmp_path / "fused" / "scene.json").is_file() and (tmp_path / "scores.json").is_file()
+    assert (tmp_path / "scene" / "sceneopt_run.json").is_file()
