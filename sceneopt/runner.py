@@ -576,6 +576,15 @@ def run(
             file_dets = read_detections_json(det_file)
         else:
             file_dets = list(detections)
+        # A file may cover a whole split: this scene's detections are used, the others' left alone.
+        scenes = sorted({d.scene_id for d in file_dets})
+        file_dets = [d for d in file_dets if d.scene_id == image_set.scene_id]
+        if not file_dets and scenes:
+            raise InputError(
+                f"no detection of scene {image_set.scene_id} (the file has scenes {scenes})",
+                path=det_file,
+                field="scene_id",
+            )
         check_detections(file_dets, image_set, model_map, det_file)
     elif gt_boxes:
         file_dets = ground_truth_boxes(image_set, model_map)

@@ -171,6 +171,19 @@ def test_detections_for_an_unknown_object(scene_dir, ckpt, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_detections_of_other_scenes_are_left_alone(scene_dir, ckpt, tmp_path):
+    write_detections_json(tmp_path / "d.json", [Detection(5, 0, 1, (10, 10, 30, 30), 0.9)])
+    r = _run(scene_dir, "--estimator", ckpt, "--detections", tmp_path / "d.json", "--out", tmp_path / "o")
+    assert (
+        r.exit_code == 2 and "d.json: scene_id: no detection of scene 0 (the file has scenes [5])" in r.output
+    )
+    boxes = [Detection(0, 0, 1, (10, 10, 30, 30), 0.9), Detection(5, 0, 77, (10, 10, 30, 30), 0.9)]
+    write_detections_json(tmp_path / "d.json", boxes)
+    r = _run(scene_dir, "--estimator", ckpt, "--detections", tmp_path / "d.json", "--out", tmp_path / "o")
+    assert r.exit_code == 0, r.output
+    assert len(read_detections_json(tmp_path / "o" / "detections.json")) == 1
+
+
 def test_detections_for_an_image_the_set_lacks(scene_dir, ckpt, tmp_path):
     write_detections_json(tmp_path / "d.json", [Detection(0, 9, 1, (10, 10, 30, 30), 0.9)])
     r = _run(scene_dir, "--estimator", ckpt, "--detections", tmp_path / "d.json", "--out", tmp_path / "o")
