@@ -260,3 +260,26 @@ def test_the_built_in_detector_path(scene_dir, ckpt, tiny_train_dataset, tmp_pat
     assert r.exit_code == 0, r.output
     assert "3 images, " in r.output and (out / MANIFEST).is_file()
     assert read_detections_json(out / "detections.json") is not None
+
+
+@pytest.mark.parametrize("cameras", ["known", "unknown"])
+def test_camera_uncertainty_makes_priors(scene_dir, ckpt, tmp_path, gt_run, cameras):
+    import sceneopt
+    from sceneopt.runner import RunOptions
+
+    root = plain_folder(scene_dir, tmp_path / "imgs", sigma=True)
+    dets = read_detections_json(gt_run[0] / "detections.json")
+    result = sceneopt.run(
+        root,
+        models=scene_dir.parent.parent / "models",
+        estimator=ckpt,
+        detections=dets,
+        options=RunOptions(cameras=cameras, num_samples=32, min_views=1),
+    )
+    (solved,) = result.solved
+    by_view = {v.view_id: v for v in solved.problem.views}
+    if cameras == "known":  # fixed poses became priors with the given covariance: the solver refines them
+        assert all(v.prior_covariance is not None for v in by_view.values())
+        np.testing.assert_allclose(np.diag(by_view[0].prior_covariance)[3:], [0.005**2] * 3)
+    else:  # every view gives a pose and an uncertainty: they anchor the views as camera priors
+        assert all(v.T_world_cam_prior is not None for v in by_view.values())
