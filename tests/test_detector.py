@@ -79,6 +79,22 @@ def test_a_few_steps_reduce_the_loss_on_a_fixed_batch(tiny_train_dataset):
     assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3]), losses
 
 
+def test_bfloat16_channels_last_training_runs(tiny_train_dataset, tmp_path):
+    cfg = dataclasses.replace(
+        load_detector_config(TINY), precision="bfloat16", channels_last=True, max_steps=2, val_every=2
+    )
+    train_detector(cfg, tiny_train_dataset, tmp_path / "bf16")
+    lines = [json.loads(x) for x in (tmp_path / "bf16" / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(x["loss"]) for x in lines if "loss" in x) and any("val/recall" in x for x in lines)
+    assert all(
+        v.dtype == torch.float32
+        for v in load_checkpoint(tmp_path / "bf16" / "last.pt")["model"].values()
+        if v.is_floating_point()
+    )
+    with pytest.raises(InputError, match="precision: expected 'float32' or 'bfloat16'"):
+        dataclasses.replace(cfg, precision="half")
+
+
 def test_focal_loss_is_zero_for_a_perfect_heatmap_and_counts_peaks():
     target = torch.zeros(1, 2, 4, 4)
     target[0, 0, 1, 2] = 1.0

@@ -107,8 +107,11 @@ class DetectorLossWeights:
 class DetectorTrainConfig:
     """A detector training run (``eprogdr train-detector``).
 
-    batch_size: the global batch (split over ``torchrun`` processes). optim: learning rate, weight decay,
-    warm-up and flat-and-anneal schedule (``eprogdr.train.schedule``); optimizer: a timm optimizer name.
+    batch_size: the global batch (split over ``torchrun`` processes). precision: ``float32``, or
+    ``bfloat16`` (autocast of the forward; weights, losses and optimizer stay float32; fast on CPUs with
+    AMX or AVX512-BF16 and on GPUs). channels_last: NHWC tensors (faster convolutions on CPU). optim:
+    learning rate, weight decay, warm-up and flat-and-anneal schedule (``eprogdr.train.schedule``);
+    optimizer: a timm optimizer name.
     val_scenes: the last ``val_scenes`` scene ids of the split are held out; validation runs the detector
     with the default ``DetectorOptions`` on at most ``val_max_images`` of their images and reports
     recall at IoU ``val_iou`` (the metric of ``best.pt``) and precision. patience: stop after this many
@@ -122,6 +125,8 @@ class DetectorTrainConfig:
     optim: OptimConfig = OptimConfig(lr=2e-3, weight_decay=1e-4, warmup_steps=100, anneal_point=0.6)
     losses: DetectorLossWeights = DetectorLossWeights()
     optimizer: str = "adamw"
+    precision: str = "float32"
+    channels_last: bool = False
     batch_size: int = 16
     max_steps: int = 3000
     val_every: int = 250
@@ -146,6 +151,8 @@ class DetectorTrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise InputError(f"expected an integer >= 0, got {v!r}", field=name)
+        if self.precision not in ("float32", "bfloat16"):
+            raise InputError(f"expected 'float32' or 'bfloat16', got {self.precision!r}", field="precision")
         if not 0.0 < self.val_iou <= 1.0:
             raise InputError(f"expected a number in (0, 1], got {self.val_iou!r}", field="val_iou")
         if not self.time_limit_min >= 0:

@@ -167,6 +167,8 @@ def _train(config, dataset_dir: Path, run_dir: Path, resume: bool, on_log, info:
     device = info.device
     torch.manual_seed(config.seed + info.rank)
     model = CenterNet(config.network, len(obj_ids)).to(device)
+    if config.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
     try:
         optimizer = timm.optim.create_optimizer_v2(
@@ -251,7 +253,12 @@ def _train(config, dataset_dir: Path, run_dir: Path, resume: bool, on_log, info:
         t0 = time.perf_counter()
         wait_time += t0 - t_wait
         batch = _to(keys_batch, device)
-        loss, terms = detector_loss(config.losses, ddp(batch["image"]), batch)
+        image = batch["image"]
+        if config.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bfloat16"):
+            out = ddp(image)
+        loss, terms = detector_loss(config.losses, out, batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip)
