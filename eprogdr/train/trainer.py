@@ -263,32 +263,23 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         {o: models[o] for o in obj_ids}, num_model_points=config.num_model_points, seed=config.seed
     )
     net = config.network
-    train_set = RoiDataset(
-        ds,
-        config.split,
-        obj_ids,
-        models,
-        geoms,
-        config.data,
-        net.input_res,
-        net.output_res,
-        scene_ids=train_scenes,
-        train=True,
-        seed=config.seed,
-    )
-    val_set = RoiDataset(
-        ds,
-        config.split,
-        obj_ids,
-        models,
-        geoms,
-        config.data,
-        net.input_res,
-        net.output_res,
-        scene_ids=val_scenes,
-        train=False,
-        seed=config.seed,
-    )
+
+    def rois(scene_ids, train: bool) -> RoiDataset:
+        return RoiDataset(
+            ds,
+            config.split,
+            obj_ids,
+            models,
+            geoms,
+            config.data,
+            net.input_res,
+            net.output_res,
+            scene_ids=scene_ids,
+            train=train,
+            seed=config.seed,
+        )
+
+    train_set, val_set = rois(train_scenes, True), rois(val_scenes, False)
     keep = np.linspace(0, len(val_set) - 1, min(config.val_max_rois, len(val_set))).round().astype(int)
     val_subset = torch.utils.data.Subset(val_set, sorted(set(keep.tolist())))
 
@@ -306,8 +297,12 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     # weight decay, and none on norms, biases and ConvNeXt's layer scales (timm's 1-D parameter groups):
     # coupled L2 at 0.01 drove every layer scale of a from-scratch ConvNeXt to 0, turning its blocks off.
     optimizer = timm.optim.create_optimizer_v2(
-        model, "lookahead_radamw", lr=pcfg.optim.lr, weight_decay=pcfg.optim.weight_decay,
-        betas=(0.95, 0.999), eps=1e-5,
+        model,
+        "lookahead_radamw",
+        lr=pcfg.optim.lr,
+        weight_decay=pcfg.optim.weight_decay,
+        betas=(0.95, 0.999),
+        eps=1e-5,
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, pcfg.max_steps, pcfg.optim)
@@ -346,7 +341,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         )
         logs = _Logs(run_dir)
 
-    def payload(stopped: bool = False) -> dict[str, Any]:
+    def payload(finished: bool = False) -> dict[str, Any]:
         states = [_rng_state(gen)]
         if info.world_size > 1:
             gathered: list[Any] = [None] * info.world_size
@@ -367,7 +362,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
             "n_train_points": n_points,
             "train_seconds": seconds_before + time.time() - t_start,
             "train_images_per_s": images_per_s(),
-            "stopped": stopped,
+            "finished": finished,
         }
 
     batches = GlobalBatchSampler(
@@ -478,7 +473,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
             stopped = "time_limit"
         if stopped != "max_steps":
             break
-    state = payload(stopped=stopped != "time_limit")
+    state = payload(finished=stopped != "time_limit")
     if info.is_main:
         save_checkpoint(run_dir / "last.pt", state)
         if not (run_dir / "best.pt").exists():
