@@ -14,7 +14,7 @@ phase1:
   log_every: 10
 phase2:
   batch_size: 32
-  max_steps: 250
+  max_steps: 200
   optim: {warmup_steps: 40}
   val_every: 50
   patience: 4
