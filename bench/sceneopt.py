@@ -72,7 +72,7 @@ from sceneopt.frontend.initialization import align_to_priors  # noqa: E402
 from sceneopt.graph.solver import SceneSolverOptions, solve_scene  # noqa: E402
 from sceneopt.outputs.export import scene_to_pose_estimates  # noqa: E402
 from sceneopt.pipeline import PipelineOptions, build_problems, optimize_scenes  # noqa: E402
-from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View  # noqa: E402
+from sceneopt.problem import MixtureComponent, ObjectHypothesis, SceneDetection, SceneProblem, View  # noqa: E402
 
 console = Console(width=170)
 
@@ -321,7 +321,7 @@ def scaling_problem(
                 w[[0, 1]] = w[[1, 0]]
             order = np.argsort(-w)
             comps = tuple(MixtureComponent(poses[k], cov, float(w[k])) for k in order)
-            dets.append(Detection(len(dets), v, 1, 0.9, comps, 0.05, out_cov))
+            dets.append(SceneDetection(len(dets), v, 1, 0.9, comps, 0.05, out_cov))
             members.append(len(dets) - 1)
         objects.append(
             ObjectHypothesis(1, tuple(members), T_wo[o] @ se3_exp(_fixed_norm_offset(rng, 0.01, 0.01)))

@@ -30,8 +30,10 @@ class MixtureComponent:
 
 
 @dataclass(frozen=True, eq=False)
-class Detection:
-    """One detection (an object instance in one view) compressed to mixture components.
+class SceneDetection:
+    """One detection (an object instance in one view) compressed to mixture components: the
+    problem side of a detection (the detector's 2D box is ``eprogdr.bop.Detection``, and its pose
+    distribution ``eprogdr.distribution.DetectionDistribution``).
 
     ``index`` is the detection's id, unique within its scene (``SceneProblem`` checks this);
     ``ObjectHypothesis.detections`` and ``DetectionSupport.detection_index`` refer to it, never to a
@@ -91,7 +93,7 @@ class SceneProblem:
 
     scene_id: int
     views: tuple[View, ...]
-    detections: tuple[Detection, ...]
+    detections: tuple[SceneDetection, ...]
     objects: tuple[ObjectHypothesis, ...]
     T_world_cam_init: Mapping[int, np.ndarray]
     view_groups: tuple[tuple[int, ...], ...]

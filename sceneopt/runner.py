@@ -247,7 +247,7 @@ def check_detections(
     source: Path | None = None,
 ) -> None:
     """Every detection names an image of the set, an object with a model, and a box on the image."""
-    from eprogdr.bop.images import image_size
+    from eprogdr.bop.images import read_image_size
     from eprogdr.data.crop import check_box_in_image
 
     position: dict[tuple[int, int], int] = {}
@@ -270,7 +270,7 @@ def check_detections(
                 field="obj_id",
             )
         if d.im_id not in sizes:
-            sizes[d.im_id] = image_size(images.records[d.im_id].rgb_path)
+            sizes[d.im_id] = read_image_size(images.records[d.im_id].rgb_path)
         try:
             check_box_in_image(np.asarray(d.bbox), sizes[d.im_id], field="bbox_est")
         except InputError as e:

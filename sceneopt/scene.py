@@ -10,7 +10,7 @@ import numpy as np
 @dataclass(frozen=True)
 class DetectionSupport:
     """A detection supporting an object, with the posterior of each of its components at the
-    solution (same order as ``Detection.components``; the last entry is the outlier component).
+    solution (same order as ``SceneDetection.components``; the last entry is the outlier component).
     ``selected_component``: the component the solver used (max-sum/max: the active k* at the
     solution; hybrid: the discrete MAP mode; robust-gaussian: the top component); -1 if unknown."""
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from eprogdr.geometry import invert_pose, look_at, se3_exp
-from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
+from sceneopt.problem import MixtureComponent, ObjectHypothesis, SceneDetection, SceneProblem, View
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,7 +79,7 @@ def toy_scene(
             )
             i = len(dets)
             dets.append(
-                Detection(
+                SceneDetection(
                     index=i,
                     view_id=v,
                     obj_id=1 + o % 3,

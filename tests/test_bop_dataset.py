@@ -18,9 +18,9 @@ from eprogdr.bop import (
     load_depth,
     load_mask,
     load_rgb,
-    load_user_mesh,
     read_scene_camera,
     read_scene_gt,
+    read_user_mesh,
     write_depth,
     write_mask,
     write_models,
@@ -87,7 +87,7 @@ def build_dataset(root: Path, images: bool = True) -> dict:
 
 def load_user_mesh_from(mesh: trimesh.Trimesh, path: Path, obj_id: int, **kw):
     mesh.export(path)
-    return load_user_mesh(path, obj_id, **kw)
+    return read_user_mesh(path, obj_id, **kw)
 
 
 @pytest.fixture

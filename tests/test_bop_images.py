@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eprogdr.bop.images import image_size, read_depth, read_mask, read_rgb, write_depth, write_mask, write_rgb
+from eprogdr.bop.images import (
+    read_depth,
+    read_image_size,
+    read_mask,
+    read_rgb,
+    write_depth,
+    write_mask,
+    write_rgb,
+)
 from eprogdr.errors import InputError
 
 H, W = 24, 32
@@ -138,6 +146,6 @@ def test_image_size_reads_header_only(tmp_path):
     write_rgb(path, np.zeros((H, W, 3), np.uint8))
     data = path.read_bytes()
     path.write_bytes(data[:100])  # header intact, pixel data gone: the size is still known
-    assert image_size(path) == (W, H)
+    assert read_image_size(path) == (W, H)
     with pytest.raises(InputError, match="image file not found"):
-        image_size(tmp_path / "none.png")
+        read_image_size(tmp_path / "none.png")

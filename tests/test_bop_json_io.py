@@ -7,27 +7,27 @@ import json
 import numpy as np
 import pytest
 
-from eprogdr.bop.json_io import dumps_bop_json, load_json, write_bop_json
+from eprogdr.bop.json_io import dumps_bop_json, read_json, write_bop_json
 from eprogdr.errors import InputError
 
 
 def test_int_keys_recursive(tmp_path):
     p = tmp_path / "a.json"
     p.write_text('{"1": {"2": [1, 2], "cam_K": 3}, "-4": 5, "x7": 6}')
-    assert load_json(p) == {1: {2: [1, 2], "cam_K": 3}, -4: 5, "x7": 6}
-    assert load_json(p, keys_to_int=False) == {"1": {"2": [1, 2], "cam_K": 3}, "-4": 5, "x7": 6}
+    assert read_json(p) == {1: {2: [1, 2], "cam_K": 3}, -4: 5, "x7": 6}
+    assert read_json(p, keys_to_int=False) == {"1": {"2": [1, 2], "cam_K": 3}, "-4": 5, "x7": 6}
 
 
 def test_malformed_json_names_file_and_line(tmp_path):
     p = tmp_path / "scene_gt.json"
     p.write_text('{\n  "0": [1, 2,\n}')
     with pytest.raises(InputError, match=r"scene_gt\.json: malformed JSON at line 3"):
-        load_json(p)
+        read_json(p)
     with pytest.raises(InputError, match=r"missing\.json: file not found"):
-        load_json(tmp_path / "missing.json")
+        read_json(tmp_path / "missing.json")
     p.write_text('{"0": Infinity}')
     with pytest.raises(InputError, match="non-finite number 'Infinity'"):
-        load_json(p)
+        read_json(p)
 
 
 def test_layout_matches_toolkit():
@@ -44,7 +44,7 @@ def test_round_trip_is_exact_and_deterministic(tmp_path):
     write_bop_json(a, content)
     write_bop_json(b, {k: content[k] for k in reversed(list(content))})
     assert a.read_bytes() == b.read_bytes()
-    back = load_json(a)
+    back = read_json(a)
     for i in range(5):
         assert back[i]["cam_R_m2c"] == content[i]["cam_R_m2c"].tolist()  # bit-exact floats
         assert back[i]["n"] == i

@@ -11,7 +11,7 @@ import trimesh
 from PIL import Image
 from scipy.spatial.distance import pdist
 
-from eprogdr.bop import ObjectModel, compute_diameter, load_user_mesh, read_models, write_models
+from eprogdr.bop import ObjectModel, compute_diameter, read_models, read_user_mesh, write_models
 from eprogdr.errors import InputError
 from eprogdr.geometry import make_pose, so3_exp
 
@@ -186,12 +186,12 @@ def test_load_user_mesh_units(tmp_path, suffix):
     path = tmp_path / f"user.{suffix}"
     box.export(path)
     flip = make_pose(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
-    m = load_user_mesh(path, 5, units="mm", symmetries_discrete=[flip])
+    m = read_user_mesh(path, 5, units="mm", symmetries_discrete=[flip])
     assert m.obj_id == 5 and m.path == path
     assert m.diameter == pytest.approx(np.sqrt(0.1**2 + 0.06**2 + 0.04**2), rel=1e-6)
     np.testing.assert_allclose(m.bbox_min, [-0.05, -0.03, -0.02], atol=1e-7)
     np.testing.assert_allclose(m.symmetries_discrete, flip[None])
-    m_cm = load_user_mesh(path, 5, units="cm")
+    m_cm = read_user_mesh(path, 5, units="cm")
     assert m_cm.diameter == pytest.approx(10 * m.diameter, rel=1e-6)
 
 
@@ -199,13 +199,13 @@ def test_load_user_mesh_bad_arguments(tmp_path):
     path = tmp_path / "u.ply"
     _coloured_box().export(path)
     with pytest.raises(InputError, match="units: expected units 'm', 'cm' or 'mm'"):
-        load_user_mesh(path, 1, units="inch")
+        read_user_mesh(path, 1, units="inch")
     with pytest.raises(InputError, match="symmetries_discrete: entry 0 is not a rigid"):
-        load_user_mesh(path, 1, symmetries_discrete=[np.diag([2.0, 1, 1, 1])])
+        read_user_mesh(path, 1, symmetries_discrete=[np.diag([2.0, 1, 1, 1])])
     with pytest.raises(InputError, match="symmetries_continuous: entry 0"):
-        load_user_mesh(path, 1, symmetries_continuous=[(np.zeros(3), np.zeros(3))])
+        read_user_mesh(path, 1, symmetries_continuous=[(np.zeros(3), np.zeros(3))])
     with pytest.raises(InputError, match=r"none\.obj: model file not found"):
-        load_user_mesh(tmp_path / "none.obj", 1)
+        read_user_mesh(tmp_path / "none.obj", 1)
 
 
 def test_compute_diameter_exact():

@@ -12,7 +12,7 @@ from eprogdr.geometry import bbox_corners, invert_pose, look_at, make_pose, se3_
 from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.graph.estimate_report import marginal_covariances
 from sceneopt.graph.solver import SceneSolverOptions, solve_scene
-from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
+from sceneopt.problem import MixtureComponent, ObjectHypothesis, SceneDetection, SceneProblem, View
 from sceneopt.toy_problem import toy_scene
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -64,7 +64,7 @@ def _two_view_toy(init: str) -> tuple[SceneProblem, np.ndarray]:
     cams = [look_at(np.array([1.0, 0, 0.5]), np.zeros(3)), look_at(np.array([0, 1.0, 0.5]), np.zeros(3))]
     flip = make_pose(so3_exp(np.array([np.pi / 2, 0, 0])), np.zeros(3))
     Z = [invert_pose(c) @ T_wo for c in cams]
-    det_a = Detection(
+    det_a = SceneDetection(
         0,
         0,
         1,
@@ -73,7 +73,7 @@ def _two_view_toy(init: str) -> tuple[SceneProblem, np.ndarray]:
         0.05,
         OUT_COV,
     )
-    det_b = Detection(1, 1, 1, 0.9, (MixtureComponent(Z[1], COV, 0.95),), 0.05, OUT_COV)
+    det_b = SceneDetection(1, 1, 1, 0.9, (MixtureComponent(Z[1], COV, 0.95),), 0.05, OUT_COV)
     T_init = {
         "wrong": cams[0] @ Z[0] @ flip,
         "near": T_wo @ se3_exp(np.array([0.05, -0.05, 0.05, 0.02, 0, 0.01])),
@@ -148,7 +148,7 @@ def test_symmetric_object_seen_as_different_symmetric_copies_is_fused():
     T_wo = make_pose(so3_exp(np.array([0.1, 0.2, 0.3])), np.zeros(3))
     cams = [look_at(np.array([np.cos(a), np.sin(a), 0.5]), np.zeros(3)) for a in (0.0, 2.0, 4.0)]
     dets = tuple(
-        Detection(
+        SceneDetection(
             v, v, 5, 0.9, (MixtureComponent(invert_pose(c) @ T_wo @ sym[v % 2], COV, 0.95),), 0.05, OUT_COV
         )
         for v, c in enumerate(cams)

@@ -1,4 +1,4 @@
-"""One meaning of ``Detection.index``: an id unique in its scene, never a list position.
+"""One meaning of ``SceneDetection.index``: an id unique in its scene, never a list position.
 
 Detections numbered other than 0..N-1 in list order used to pass validation and then be mixed up
 by initialisation (RANSAC's matches are ids, its grouping used positions) and re-association

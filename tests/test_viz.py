@@ -14,7 +14,7 @@ from eprogdr.bop.records import ObjectModel
 from eprogdr.distribution import PoseDistribution
 from eprogdr.geometry import invert_pose, make_pose, se3_exp
 from sceneopt.outputs.viz import TIMELINE, VizOptions, save_scenes_rrd, scene_root, visible_ellipsoid
-from sceneopt.problem import Detection, MixtureComponent, ObjectHypothesis, SceneProblem, View
+from sceneopt.problem import MixtureComponent, ObjectHypothesis, SceneDetection, SceneProblem, View
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
 
@@ -63,7 +63,7 @@ def _scene():
         )
         comp = MixtureComponent(T_cam_obj=T_co, covariance=np.eye(6) * 1e-4, weight=0.95)
         dets.append(
-            Detection(
+            SceneDetection(
                 index=i,
                 view_id=vid,
                 obj_id=3,

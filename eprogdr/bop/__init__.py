@@ -2,21 +2,29 @@
 
 from eprogdr.bop.dataset import (
     BopDataset,
-    image_size,
     load_depth,
+    load_image_size,
     load_mask,
     load_rgb,
     read_test_targets,
 )
 from eprogdr.bop.detections import Detection, read_detections_json, write_detections_json
-from eprogdr.bop.images import read_depth, read_mask, read_rgb, write_depth, write_mask, write_rgb
-from eprogdr.bop.json_io import load_json, write_bop_json
+from eprogdr.bop.images import (
+    read_depth,
+    read_image_size,
+    read_mask,
+    read_rgb,
+    write_depth,
+    write_mask,
+    write_rgb,
+)
+from eprogdr.bop.json_io import read_json, write_bop_json
 from eprogdr.bop.models import (
     compute_diameter,
-    load_user_mesh,
     models_info_entry,
     read_models,
     read_models_info,
+    read_user_mesh,
     resample_for_evaluation,
     write_models,
 )
@@ -50,16 +58,16 @@ __all__ = [
     "compute_test_targets",
     "continuous_steps",
     "depth_path",
-    "image_size",
     "load_depth",
-    "load_json",
+    "load_image_size",
     "load_mask",
     "load_rgb",
-    "load_user_mesh",
     "mask_path",
     "models_info_entry",
     "read_depth",
     "read_detections_json",
+    "read_image_size",
+    "read_json",
     "read_mask",
     "read_models",
     "read_models_info",
@@ -69,13 +77,14 @@ __all__ = [
     "read_scene_gt",
     "read_scene_gt_info",
     "read_test_targets",
+    "read_user_mesh",
+    "resample_for_evaluation",
     "rgb_path",
     "symmetry_transforms",
     "write_bop_json",
     "write_depth",
     "write_detections_json",
     "write_mask",
-    "resample_for_evaluation",
     "write_models",
     "write_results_csv",
     "write_rgb",

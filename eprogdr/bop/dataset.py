@@ -18,7 +18,7 @@ import numpy as np
 
 from eprogdr.bop import images as _images
 from eprogdr.bop.fields import require_int
-from eprogdr.bop.json_io import load_json
+from eprogdr.bop.json_io import read_json
 from eprogdr.bop.models import MODELS_INFO, read_models, read_models_info
 from eprogdr.bop.records import ImageRecord, ObjectModel, Scene, TestTarget
 from eprogdr.bop.scene_files import read_scene_camera, read_scene_gt
@@ -206,13 +206,13 @@ class BopDataset:
 
     def image_size(self, record: ImageRecord) -> tuple[int, int]:
         """(width, height) of an image from its file header (rgb, else depth); pixels are not decoded."""
-        return image_size(record)
+        return load_image_size(record)
 
 
 def read_test_targets(path: str | Path) -> list[TestTarget]:
     """``test_targets_bop19.json`` -> [TestTarget], validated."""
     path = Path(path)
-    data = load_json(path)
+    data = read_json(path)
     if not isinstance(data, list):
         raise InputError("expected a list of {scene_id, im_id, obj_id, inst_count}", path=path)
     out = []
@@ -236,14 +236,14 @@ def read_test_targets(path: str | Path) -> list[TestTarget]:
 # --------------------------------------------------------------------------------- image loading
 
 
-def image_size(record: ImageRecord) -> tuple[int, int]:
+def load_image_size(record: ImageRecord) -> tuple[int, int]:
     """(width, height) of a record's image from the file header (rgb, else depth)."""
     path = record.rgb_path or record.depth_path
     if path is None:
         raise InputError(
             f"scene {record.scene_id} im_id {record.im_id} has no rgb, gray or depth image", field="rgb_path"
         )
-    return _images.image_size(path)
+    return _images.read_image_size(path)
 
 
 def load_rgb(record: ImageRecord) -> np.ndarray:

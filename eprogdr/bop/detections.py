@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from eprogdr.bop.fields import finite_floats, normalize_image_record, require_int, require_number
-from eprogdr.bop.json_io import load_json, write_bop_json
+from eprogdr.bop.json_io import read_json, write_bop_json
 from eprogdr.errors import InputError
 
 
@@ -58,7 +58,7 @@ def _parse_key(key: Any, path: Path) -> tuple[int, int]:
 def read_detections_json(path: str | Path) -> list[Detection]:
     """Read GDRNPP detections; validates keys, obj_id, bbox_est (4 finite, w, h >= 0), score, time."""
     path = Path(path)
-    data = load_json(path, keys_to_int=False)
+    data = read_json(path, keys_to_int=False)
     if not isinstance(data, dict):
         raise InputError("expected an object mapping 'scene_id/im_id' to lists of detections", path=path)
     out = []

@@ -138,7 +138,7 @@ def write_mask(path: str | Path, mask: np.ndarray) -> None:
     atomic_write_bytes(path, _encode(im, path))
 
 
-def image_size(path: str | Path) -> tuple[int, int]:
+def read_image_size(path: str | Path) -> tuple[int, int]:
     """(width, height) from the image header only; the pixels are not decoded."""
     path = Path(path)
     try:

@@ -21,7 +21,7 @@ from eprogdr.text_files import read_text
 
 
 def _int_keys(obj: dict[str, Any]) -> dict[Any, Any]:
-    # Same rule as bop_toolkit's ``load_json(keys_to_int=True)``: keys that look like ints become ints.
+    # Same rule as bop_toolkit's ``read_json(keys_to_int=True)``: keys that look like ints become ints.
     out: dict[Any, Any] = {}
     for k, v in obj.items():
         s = k[1:] if k.startswith("-") else k
@@ -29,7 +29,7 @@ def _int_keys(obj: dict[str, Any]) -> dict[Any, Any]:
     return out
 
 
-def load_json(path: str | Path, keys_to_int: bool = True) -> Any:
+def read_json(path: str | Path, keys_to_int: bool = True) -> Any:
     """Read a JSON file; with ``keys_to_int`` every dict key made of digits becomes an ``int``.
 
     Raises InputError naming the file when it is missing, unreadable or not valid JSON.

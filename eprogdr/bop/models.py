@@ -22,7 +22,7 @@ from PIL import Image
 
 from eprogdr.atomic_io import atomic_write_bytes
 from eprogdr.bop.fields import finite_floats, require_number
-from eprogdr.bop.json_io import load_json, write_bop_json
+from eprogdr.bop.json_io import read_json, write_bop_json
 from eprogdr.bop.records import ObjectModel
 from eprogdr.errors import InputError
 from eprogdr.geometry import rotation_error
@@ -112,7 +112,7 @@ def _parse_symmetries(
 def read_models_info(path: str | Path) -> dict[int, dict[str, Any]]:
     """Read ``models_info.json`` (raw, millimetres) as {obj_id: entry}; checks it is an object of objects."""
     path = Path(path)
-    info = load_json(path)
+    info = read_json(path)
     if not isinstance(info, dict) or not all(isinstance(k, int) for k in info):
         raise InputError("expected an object mapping integer obj_ids to model entries", path=path)
     for obj_id, entry in info.items():
@@ -273,7 +273,7 @@ def user_mesh_symmetries(
     return disc, cont, path
 
 
-def load_user_mesh(
+def read_user_mesh(
     path: str | Path,
     obj_id: int,
     units: str | None = "m",

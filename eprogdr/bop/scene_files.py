@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from eprogdr.bop.fields import finite_floats, parse_rotation, require_int, require_number
-from eprogdr.bop.json_io import load_json
+from eprogdr.bop.json_io import read_json
 from eprogdr.bop.records import Camera, GTInfo, GTInstance
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose, make_pose
@@ -74,7 +74,7 @@ def parse_camera(entry: Any, path: Path, im_id: int) -> Camera:
 def read_scene_camera(path: str | Path) -> dict[int, Camera]:
     """``scene_camera.json`` -> {im_id: Camera}."""
     path = Path(path)
-    data = _im_dict(load_json(path), path)
+    data = _im_dict(read_json(path), path)
     return {im_id: parse_camera(data[im_id], path, im_id) for im_id in sorted(data)}
 
 
@@ -97,7 +97,7 @@ def read_scene_gt(
     (naming ``models_info_path``).
     """
     path = Path(path)
-    data = _im_dict(load_json(path), path)
+    data = _im_dict(read_json(path), path)
     infos = read_scene_gt_info(info_path) if info_path is not None else None
     if infos is not None:
         missing = sorted(set(data) - set(infos))
@@ -167,7 +167,7 @@ def parse_gt_info(e: Any, path: Path, where: str) -> GTInfo:
 def read_scene_gt_info(path: str | Path) -> dict[int, list[GTInfo]]:
     """``scene_gt_info.json`` -> {im_id: [GTInfo]}, one per entry of ``scene_gt.json`` (same order)."""
     path = Path(path)
-    data = _im_dict(load_json(path), path)
+    data = _im_dict(read_json(path), path)
     out: dict[int, list[GTInfo]] = {}
     for im_id in sorted(data):
         entries = data[im_id]

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eprogdr.bop.dataset import BopDataset, image_size, load_depth, load_rgb
+from eprogdr.bop.dataset import BopDataset, load_depth, load_image_size, load_rgb
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ImageRecord
 from eprogdr.bop.results import PoseEstimate
@@ -24,7 +24,7 @@ GT_MIN_VISIB_FRACT = 0.1
 
 def ground_truth_detections(record: ImageRecord, obj_ids: Sequence[int] | None = None) -> list[Detection]:
     """One detection per sufficiently visible GT instance: its amodal box clipped to the image, score 1."""
-    W, H = image_size(record)
+    W, H = load_image_size(record)
     out = []
     for g in record.gt:
         if g.info is None:

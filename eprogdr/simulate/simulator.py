@@ -478,13 +478,13 @@ class Simulator:
         image_size: Callable[[ImageRecord], tuple[int, int]] | None = None,
         min_iou: float = 0.3,
     ) -> None:
-        from eprogdr.bop.dataset import image_size as image_size_from_file
+        from eprogdr.bop.dataset import load_image_size
 
         self.config = config
         self.seed = int(seed)
         self.min_iou = float(min_iou)
         self._infos = {obj_id: _model_info(m, config) for obj_id, m in sorted(models.items())}
-        self._image_size = image_size or image_size_from_file
+        self._image_size = image_size or load_image_size
 
     def distributions_for_image(
         self, record: ImageRecord, detections: Sequence[Detection] | None

@@ -32,7 +32,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop import writer
 from eprogdr.bop.dataset import read_test_targets
-from eprogdr.bop.json_io import load_json, write_bop_json
+from eprogdr.bop.json_io import read_json, write_bop_json
 from eprogdr.bop.models import (
     MODELS_INFO,
     models_info_entry,
@@ -81,7 +81,7 @@ def _check_existing(folder: Path, fingerprint: str, scene_id: int, overwrite: bo
             "it is kept as it is: remove it, choose another output folder, or fewer --scenes",
             path=folder,
         )
-    data = load_json(marker, keys_to_int=False)
+    data = read_json(marker, keys_to_int=False)
     if (
         not isinstance(data, dict)
         or data.get("fingerprint") != fingerprint
@@ -264,7 +264,7 @@ def _plan_dataset_files(
     write_camera = True
     if cam_path.exists():
         try:
-            old = load_json(cam_path, keys_to_int=False)
+            old = read_json(cam_path, keys_to_int=False)
         except InputError:
             old = None
         same = (

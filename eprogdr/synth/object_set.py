@@ -8,10 +8,10 @@ from pathlib import Path
 
 from eprogdr.bop.models import (
     MODELS_INFO,
-    load_user_mesh,
     models_info_entry,
     ply_bytes,
     read_models,
+    read_user_mesh,
     user_mesh_symmetries,
 )
 from eprogdr.bop.records import ObjectModel
@@ -41,7 +41,7 @@ def load_object_set(config: SynthConfig) -> list[ObjectModel]:
         if not path.exists():
             raise InputError("no such models folder or mesh file", path=path, field="models")
         disc, cont, _ = user_mesh_symmetries(path, 1, config.symmetries_path)
-        return [load_user_mesh(path, 1, config.mesh_units, disc, cont)]
+        return [read_user_mesh(path, 1, config.mesh_units, disc, cont)]
     models = demo_objects()
     if config.object_ids is None:
         return models

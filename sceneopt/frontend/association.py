@@ -26,7 +26,7 @@ import numpy as np
 from eprogdr.geometry import adjoint, invert_pose, se3_exp, se3_log
 from sceneopt.frontend.components import corner_sigma
 from sceneopt.frontend.symmetric_distance import symmetric_distance
-from sceneopt.problem import Detection, ObjectHypothesis
+from sceneopt.problem import ObjectHypothesis, SceneDetection
 
 _CHUNK_ELEMENTS = 4_000_000
 #: Likelihood floor of a detection with no component at a candidate (about its outlier weight x the
@@ -47,12 +47,12 @@ class AssociationOptions:
     min_detections: int = 1
 
 
-def component_poses(det: Detection) -> np.ndarray:
+def component_poses(det: SceneDetection) -> np.ndarray:
     """(C, 4, 4) ``T_cam_obj`` of a detection's components."""
     return np.stack([c.T_cam_obj for c in det.components])
 
 
-def component_sigmas(det: Detection, corners: np.ndarray) -> np.ndarray:
+def component_sigmas(det: SceneDetection, corners: np.ndarray) -> np.ndarray:
     """(C,) RMS corner displacement (m) of each component under its covariance."""
     return np.array([corner_sigma(c.covariance, corners) for c in det.components])
 
@@ -113,7 +113,7 @@ def group_with_view_exclusivity(
 
 
 def consensus_pose(
-    members: Sequence[Detection],
+    members: Sequence[SceneDetection],
     world_poses: Sequence[np.ndarray],
     corners: np.ndarray,
     symmetries: np.ndarray,
@@ -189,7 +189,7 @@ def fuse_poses(
 
 
 def associate_known_cameras(
-    detections: Sequence[Detection],
+    detections: Sequence[SceneDetection],
     T_world_cam: Mapping[int, np.ndarray],
     symmetries: Mapping[int, np.ndarray],
     corners: Mapping[int, np.ndarray],
@@ -197,7 +197,7 @@ def associate_known_cameras(
 ) -> tuple[ObjectHypothesis, ...]:
     """Group detections (with known cameras) into object hypotheses; see the module docstring.
 
-    detections: any subset of a scene's detections; hypotheses name them by ``Detection.index``.
+    detections: any subset of a scene's detections; hypotheses name them by ``SceneDetection.index``.
     T_world_cam: view_id -> (4, 4). Returns the hypotheses ordered by their first detection.
     """
     options = options or AssociationOptions()
@@ -224,7 +224,7 @@ def associate_known_cameras(
 
 
 def hypotheses_from_groups(
-    detections: Sequence[Detection],
+    detections: Sequence[SceneDetection],
     groups: Sequence[Sequence[int]],
     world: Sequence[np.ndarray],
     symmetries: Mapping[int, np.ndarray],

@@ -20,7 +20,7 @@ from eprogdr.distribution import PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.geometry import hat, invert_pose, is_rotation, se3_exp, se3_log
 from sceneopt.frontend.symmetric_distance import symmetric_distance
-from sceneopt.problem import Detection, MixtureComponent
+from sceneopt.problem import MixtureComponent, SceneDetection
 
 
 @dataclass(frozen=True)
@@ -213,10 +213,10 @@ def make_detection(
     symmetries: np.ndarray,
     corners: np.ndarray,
     options: ComponentOptions | None = None,
-) -> Detection:
-    """A :class:`Detection` (index, view, label, score, compressed mixture, source distribution)."""
+) -> SceneDetection:
+    """A :class:`SceneDetection` (index, view, label, score, compressed mixture, source distribution)."""
     comps, w_out, cov_out = compress_distribution(dist, symmetries, corners, options)
-    return Detection(
+    return SceneDetection(
         index=int(index),
         view_id=int(view_id),
         obj_id=dist.obj_id,

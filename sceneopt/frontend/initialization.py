@@ -27,7 +27,7 @@ from sceneopt.frontend.association import (
     pairwise_component_distances,
 )
 from sceneopt.frontend.ransac import PairLink
-from sceneopt.problem import Detection, ObjectHypothesis
+from sceneopt.problem import ObjectHypothesis, SceneDetection
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +100,7 @@ def chain_cameras(group: Sequence[int], links: Sequence[PairLink]) -> tuple[dict
 
 
 def initialize_unknown_cameras(
-    detections: Sequence[Detection],
+    detections: Sequence[SceneDetection],
     view_ids: Sequence[int],
     links: Sequence[PairLink],
     symmetries: Mapping[int, np.ndarray],
@@ -131,7 +131,7 @@ def initialize_unknown_cameras(
         T_world_cam.update(poses)
 
     group_of = {v: gi for gi, g in enumerate(groups) for v in g}
-    # RANSAC's matches name detections by Detection.index (an id); the grouping below works on
+    # RANSAC's matches name detections by SceneDetection.index (an id); the grouping below works on
     # positions in ``detections``.
     pos = {d.index: k for k, d in enumerate(detections)}
     edges = [(pos[a], pos[b], d) for l in links for (a, b, d) in l.matches]

@@ -1,7 +1,7 @@
 """From a dataset and pose distributions to one :class:`~sceneopt.problem.SceneProblem` per scene.
 
 ``build_problems`` checks the input against the dataset (``sceneopt.frontend.validation``), turns
-every distribution into a :class:`~sceneopt.problem.Detection` (``sceneopt.frontend.components``),
+every distribution into a :class:`~sceneopt.problem.SceneDetection` (``sceneopt.frontend.components``),
 associates detections to objects and initialises cameras (known cameras:
 ``sceneopt.frontend.association``; unknown: ``sceneopt.frontend.ransac`` +
 ``sceneopt.frontend.initialization``) and reports, per scene, the views skipped for having no

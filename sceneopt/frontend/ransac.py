@@ -40,7 +40,7 @@ from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
 from sceneopt.frontend.association import component_poses, component_sigmas
 from sceneopt.frontend.symmetric_distance import symmetric_distance
-from sceneopt.problem import Detection
+from sceneopt.problem import SceneDetection
 
 _HYP_CHUNK = 4096
 
@@ -98,7 +98,7 @@ class _Candidates:
     T_inv: np.ndarray  # (n, 4, 4) T_obj_cam, the inverse of T
 
 
-def _candidates(dets: Sequence[Detection], corners: Mapping[int, np.ndarray]) -> _Candidates:
+def _candidates(dets: Sequence[SceneDetection], corners: Mapping[int, np.ndarray]) -> _Candidates:
     det, label, poses, centres, sigmas = [], [], [], [], []
     for d in dets:
         sigmas.append(component_sigmas(d, corners[d.obj_id]))
@@ -145,8 +145,8 @@ def _greedy_one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list
 
 
 def ransac_pair(
-    dets_a: Sequence[Detection],
-    dets_b: Sequence[Detection],
+    dets_a: Sequence[SceneDetection],
+    dets_b: Sequence[SceneDetection],
     symmetries: Mapping[int, np.ndarray],
     corners: Mapping[int, np.ndarray],
     options: RansacOptions | None = None,
@@ -362,7 +362,7 @@ def select_pairs(
 
 
 def match_views(
-    detections: Sequence[Detection],
+    detections: Sequence[SceneDetection],
     view_ids: Sequence[int],
     symmetries: Mapping[int, np.ndarray],
     corners: Mapping[int, np.ndarray],
@@ -376,7 +376,7 @@ def match_views(
     """
     options = options or RansacOptions()
     camera_priors = camera_priors or {}
-    by_view: dict[int, list[Detection]] = {v: [] for v in view_ids}
+    by_view: dict[int, list[SceneDetection]] = {v: [] for v in view_ids}
     for d in detections:
         by_view[d.view_id].append(d)
     view_labels = {v: [d.obj_id for d in dets] for v, dets in by_view.items()}

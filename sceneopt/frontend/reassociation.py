@@ -17,11 +17,11 @@ from eprogdr.geometry import adjoint, invert_pose, se3_log
 from sceneopt.frontend.association import associate_known_cameras, component_poses
 from sceneopt.frontend.options import PipelineOptions
 from sceneopt.frontend.symmetric_distance import symmetric_distance
-from sceneopt.problem import Detection, ObjectHypothesis, SceneProblem
+from sceneopt.problem import ObjectHypothesis, SceneDetection, SceneProblem
 from sceneopt.scene import SceneEstimate
 
 
-def detection_mahalanobis(det: Detection, T_cam_obj: np.ndarray, symmetries: np.ndarray) -> float:
+def detection_mahalanobis(det: SceneDetection, T_cam_obj: np.ndarray, symmetries: np.ndarray) -> float:
     """Smallest squared Mahalanobis distance of ``T_cam_obj`` to any component (or symmetric copy)."""
     Z = np.einsum("cij,sjk->csik", component_poses(det), symmetries)  # (C, S, 4, 4)
     e = se3_log(invert_pose(Z) @ T_cam_obj)  # (C, S, 6)
@@ -33,7 +33,7 @@ def detection_mahalanobis(det: Detection, T_cam_obj: np.ndarray, symmetries: np.
 
 
 def _flagged(
-    det: Detection,
+    det: SceneDetection,
     posteriors: Sequence[float],
     T_cam_obj: np.ndarray,
     symmetries: np.ndarray,

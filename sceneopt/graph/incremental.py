@@ -42,7 +42,7 @@ from sceneopt.graph.factors.robust_gaussian import robust_gaussian_factor, top_c
 from sceneopt.graph.layout import aligned_mixture, camera_key, object_key
 from sceneopt.graph.mixture_terms import build_terms, evaluate_terms
 from sceneopt.methods import INCREMENTAL_METHODS, Method, check_method
-from sceneopt.problem import Detection, ObjectHypothesis, SceneProblem, View
+from sceneopt.problem import ObjectHypothesis, SceneDetection, SceneProblem, View
 from sceneopt.scene import SceneEstimate, SolverStep
 
 
@@ -101,7 +101,7 @@ class IncrementalScene:
         self._anchored = False
         self._objects: dict[int, int] = {}  # object id -> label
         self._object_init: dict[int, np.ndarray] = {}
-        self._rows: list[tuple[Detection, DetectionMixture, int]] = []
+        self._rows: list[tuple[SceneDetection, DetectionMixture, int]] = []
         self._estimate = gtsam.Values()
         self._history: list[SolverStep] = []
         self._cam_init: dict[int, np.ndarray] = {}
@@ -141,7 +141,7 @@ class IncrementalScene:
     def add_view(
         self,
         view: View,
-        detections: Sequence[Detection],
+        detections: Sequence[SceneDetection],
         object_ids: Sequence[int],
         T_world_cam_init: np.ndarray | None = None,
     ) -> SceneEstimate:

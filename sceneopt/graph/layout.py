@@ -21,7 +21,7 @@ from sceneopt.graph.factors.mixture_model import (
     sqrt_information,
 )
 from sceneopt.graph.factors.symmetry_alignment import align_to_symmetry
-from sceneopt.problem import Detection, SceneProblem, View
+from sceneopt.problem import SceneDetection, SceneProblem, View
 
 
 def camera_key(view_id: int) -> int:
@@ -33,22 +33,22 @@ def object_key(object_index: int) -> int:
 
 
 @dataclass(frozen=True, eq=False)
-class DetectionRow:
+class FactorRow:
     """One detection factor: ``object_index`` is the position in ``problem.objects``."""
 
-    detection: Detection
+    detection: SceneDetection
     mixture: DetectionMixture
     object_index: int
 
 
 @dataclass(frozen=True, eq=False)
-class SceneLayout:
+class GraphLayout:
     """cam_init: view_id -> (4, 4); cam_state: view_id -> "fixed" | "gauge" | "prior" | "free";
     prior_sqrt_info, prior_pose: view_id -> (6, 6), (4, 4) for "prior" cameras;
     group_of_view: view_id -> group."""
 
     problem: SceneProblem
-    rows: tuple[DetectionRow, ...]
+    rows: tuple[FactorRow, ...]
     cam_init: dict[int, np.ndarray]
     cam_state: dict[int, str]
     prior_sqrt_info: dict[int, np.ndarray]
@@ -82,7 +82,7 @@ def _view_prior(view: View) -> tuple[np.ndarray | None, np.ndarray | None]:
     return T, R
 
 
-def build_layout(problem: SceneProblem) -> SceneLayout:
+def build_layout(problem: SceneProblem) -> GraphLayout:
     """Validate the problem and decide variables, priors and gauges."""
     views = {}
     for v in problem.views:
@@ -96,7 +96,7 @@ def build_layout(problem: SceneProblem) -> SceneLayout:
         if d.view_id not in views:
             raise InputError(f"refers to unknown view {d.view_id}", field=f"detections[{d.index}].view_id")
         dets[d.index] = d
-    pairs: list[tuple[Detection, int]] = []
+    pairs: list[tuple[SceneDetection, int]] = []
     owner: dict[int, int] = {}
     for o, obj in enumerate(problem.objects):
         where = f"objects[{o}]"
@@ -118,7 +118,7 @@ def build_layout(problem: SceneProblem) -> SceneLayout:
             owner[i] = o
             pairs.append((dets[i], o))
     mixtures = detection_mixtures([d for d, _ in pairs])
-    rows = [DetectionRow(d, m, o) for (d, o), m in zip(pairs, mixtures, strict=True)]
+    rows = [FactorRow(d, m, o) for (d, o), m in zip(pairs, mixtures, strict=True)]
     used = sorted({r.detection.view_id for r in rows})
     skipped = tuple(sorted(set(views) - set(used)))
 
@@ -157,7 +157,7 @@ def build_layout(problem: SceneProblem) -> SceneLayout:
         anchored = any(cam_state[v] in ("fixed", "prior") for v in g if v in cam_state)
         if members and not anchored:
             cam_state[members[0]] = "gauge"
-    return SceneLayout(
+    return GraphLayout(
         problem, tuple(rows), cam_init, cam_state, prior_R, prior_T, group_of_view, tuple(groups), skipped
     )
 

@@ -34,7 +34,7 @@ from sceneopt.graph.estimate_report import (
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
 from sceneopt.graph.factors.hybrid import hybrid_object_modes
 from sceneopt.graph.factors.robust_gaussian import component_factor, robust_gaussian_factor, top_component
-from sceneopt.graph.layout import SceneLayout, aligned_mixture, build_layout, camera_key, object_key
+from sceneopt.graph.layout import GraphLayout, aligned_mixture, build_layout, camera_key, object_key
 from sceneopt.graph.levenberg_marquardt import (
     LMSettings,
     SchurMarginals,
@@ -103,7 +103,7 @@ class SceneSolverOptions:
 class _State:
     """Variable poses (cameras then objects) and the constants around them."""
 
-    def __init__(self, layout: SceneLayout, objs: dict[int, np.ndarray], cams: dict[int, np.ndarray]):
+    def __init__(self, layout: GraphLayout, objs: dict[int, np.ndarray], cams: dict[int, np.ndarray]):
         self.layout = layout
         self.var_cams = layout.variable_cameras
         self.cam_slot = {v: i for i, v in enumerate(self.var_cams)}
@@ -142,7 +142,7 @@ class _State:
         return snapshot(iteration, error, self.objs, self.cams)
 
 
-def _terms(layout: SceneLayout, state: _State) -> MixtureTerms:
+def _terms(layout: GraphLayout, state: _State) -> MixtureTerms:
     p = layout.problem
     rows = layout.rows
     return build_terms(
@@ -160,7 +160,7 @@ def _terms(layout: SceneLayout, state: _State) -> MixtureTerms:
     )
 
 
-def _prior_terms(layout: SceneLayout, state: _State, X: np.ndarray, jacobians: bool):
+def _prior_terms(layout: GraphLayout, state: _State, X: np.ndarray, jacobians: bool):
     """Residuals R_p Log(P⁻¹ C) of cameras with a prior covariance: list of (slot, r, J)."""
     out = []
     for v, R in layout.prior_sqrt_info.items():
@@ -174,7 +174,7 @@ def _prior_terms(layout: SceneLayout, state: _State, X: np.ndarray, jacobians: b
 
 
 def _solve_vectorized(
-    layout: SceneLayout,
+    layout: GraphLayout,
     state: _State,
     method: MixtureMethod,
     options: SceneSolverOptions,
@@ -245,7 +245,7 @@ def _solve_vectorized(
 
 
 def _nonlinear_graph(
-    layout: SceneLayout,
+    layout: GraphLayout,
     state: _State,
     method: Method,
     options: SceneSolverOptions,
@@ -282,7 +282,7 @@ def _nonlinear_graph(
 
 
 def _solve_gtsam(
-    layout: SceneLayout,
+    layout: GraphLayout,
     state: _State,
     method: Method,
     options: SceneSolverOptions,
@@ -313,7 +313,7 @@ def _solve_gtsam(
     return float(graph.error(result)), it, lambda: gtsam.Marginals(graph, result)
 
 
-def _hybrid_modes(layout: SceneLayout, state: _State, options: SceneSolverOptions) -> dict[int, int]:
+def _hybrid_modes(layout: GraphLayout, state: _State, options: SceneSolverOptions) -> dict[int, int]:
     p = layout.problem
     by_object: dict[int, list[int]] = {}
     for n, row in enumerate(layout.rows):

@@ -27,7 +27,7 @@ import numpy as np
 from eprogdr.bop import images as bop_images
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.bop.fields import finite_floats, require_number
-from eprogdr.bop.json_io import load_json
+from eprogdr.bop.json_io import read_json
 from eprogdr.bop.records import Camera, ImageRecord, ObjectModel, Scene
 from eprogdr.errors import InputError
 
@@ -130,7 +130,7 @@ class ImageSetDataset:
         return self._eval_models
 
     def image_size(self, record: ImageRecord) -> tuple[int, int]:
-        return bop_images.image_size(record.rgb_path)
+        return bop_images.read_image_size(record.rgb_path)
 
 
 # ------------------------------------------------------------------------------------------ loading
@@ -332,7 +332,7 @@ def _covariance(entry: dict, path: Path, where: str) -> np.ndarray | None:
 
 def _load_plain_folder(root: Path) -> ImageSet:
     path = root / CAMERAS_JSON
-    data = load_json(path, keys_to_int=False)
+    data = read_json(path, keys_to_int=False)
     if not isinstance(data, dict) or not isinstance(data.get("images"), dict):
         raise InputError(
             'expected an object {"images": {"<file name>": {"K": ...}, ...}} (docs/images.md)',

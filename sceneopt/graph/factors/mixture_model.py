@@ -15,7 +15,7 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import is_rotation
-from sceneopt.problem import Detection
+from sceneopt.problem import SceneDetection
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,7 +60,7 @@ def check_pose(T: np.ndarray, where: str) -> np.ndarray:
     return T
 
 
-def detection_mixture(det: Detection) -> DetectionMixture:
+def detection_mixture(det: SceneDetection) -> DetectionMixture:
     """Validate a detection's components (+ outlier) and precompute R_k, log c_k."""
     where = f"detections[{det.index}]"
     if len(det.components) == 0:
@@ -120,7 +120,7 @@ def stack_mixtures(mixtures: Sequence[DetectionMixture]) -> MixtureBatch:
     return MixtureBatch(Z, R, logc, valid)
 
 
-def detection_mixtures(dets: Sequence[Detection]) -> list[DetectionMixture]:
+def detection_mixtures(dets: Sequence[SceneDetection]) -> list[DetectionMixture]:
     """``detection_mixture`` for many detections, validated in one batch (the per-detection path
     runs only to name the culprit when a check fails)."""
     comps = [(det, c) for det in dets for c in det.components]
