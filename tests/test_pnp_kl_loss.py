@@ -13,7 +13,7 @@ from eprogdr.pnp.cost import evaluate_cost, huber_delta
 from eprogdr.pnp.kl_loss import MonteCarloPoseLoss, derivative_regularizer, kl_loss
 from eprogdr.pnp.layer import EProPnP, EProPnPOptions
 from eprogdr.pnp.levenberg_marquardt import LMOptions, gauss_newton_step
-from tests.test_pnp_sampling import make_problem, solve_mode
+from tests.pnp_fixtures import make_problem, solve_mode
 
 F64 = torch.float64
 

@@ -23,7 +23,7 @@ from eprogdr.pnp.distribution import (
     sample_posterior,
 )
 from eprogdr.pnp.pose_vector import yvec_to_matrix
-from tests.test_pnp_sampling import make_problem
+from tests.pnp_fixtures import make_problem
 
 F64 = torch.float64
 
