@@ -248,6 +248,23 @@ def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny
         train_detector(cfg, tiny_train_dataset, tmp_path / "fresh", resume=True)
 
 
+def test_init_starts_from_a_checkpoint_s_weights(tiny_run, tiny_train_dataset, tmp_path):
+    cfg = dataclasses.replace(load_detector_config(TINY), max_steps=2, val_every=100)
+    train_detector(cfg, tiny_train_dataset, tmp_path / "ft", init=tiny_run / "best.pt")
+    ck = load_checkpoint(tmp_path / "ft" / "last.pt")
+    assert ck["step"] == 2
+    assert yaml.safe_load((tmp_path / "ft" / "config.yaml").read_text())["resolved_for"]["init"] == str(
+        tiny_run / "best.pt"
+    )
+    with pytest.raises(InputError, match="--init: the checkpoint is for objects"):
+        train_detector(
+            dataclasses.replace(cfg, object_ids=(1, 3)),
+            tiny_train_dataset,
+            tmp_path / "x",
+            init=tiny_run / "best.pt",
+        )
+
+
 def test_a_pickled_checkpoint_is_refused_and_an_estimator_checkpoint_is_named(tmp_path):
     path = tmp_path / "evil.pt"
     torch.save({"format": FORMAT, "version": 1, "kind": KIND, "x": argparse.Namespace(cmd="rm -rf ~")}, path)

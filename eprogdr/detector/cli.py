@@ -37,6 +37,9 @@ def train_detector_command(
     config: Path | None = typer.Option(
         None, "--config", help="YAML/JSON detector config (default: DetectorTrainConfig's)."
     ),
+    init: Path | None = typer.Option(
+        None, "--init", help="Start from this detector checkpoint's weights (new optimizer and schedule)."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
 ) -> None:
     """Train the 2D detector on a BOP training split (single process, or under torchrun)."""
@@ -87,9 +90,9 @@ def train_detector_command(
 
         if live is not None:
             with live:
-                result = train_detector(cfg, dataset, out, resume=resume, on_log=on_log)
+                result = train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log)
         else:
-            result = train_detector(cfg, dataset, out, resume=resume, on_log=on_log)
+            result = train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log)
     except InputError as err:
         raise _fail(err) from None
     if main:

@@ -109,13 +109,18 @@ def train_detector(
     dataset_dir: str | Path,
     run_dir: str | Path,
     *,
+    init: str | Path | None = None,
     resume: bool = False,
     on_log: Callable[[int, int, dict[str, float]], None] | None = None,
 ) -> DetectorTrainResult:
-    """Train the detector; ``on_log(step, max_steps, values)`` is called on rank 0 at every log step."""
+    """Train the detector; ``on_log(step, max_steps, values)`` is called on rank 0 at every log step.
+
+    init: a detector checkpoint whose weights start the run (a fresh optimizer and schedule; the same
+    objects and network). resume: continue the run in ``run_dir`` from its ``last.pt``.
+    """
     info = init_distributed()
     try:
-        return _train(config, Path(dataset_dir), Path(run_dir), resume, on_log, info)
+        return _train(config, Path(dataset_dir), Path(run_dir), init, resume, on_log, info)
     finally:
         shutdown(info)
 
@@ -125,9 +130,12 @@ def _subset(items: list, n: int) -> list[int]:
     return sorted(set(keep.tolist()))
 
 
-def _train(config, dataset_dir: Path, run_dir: Path, resume: bool, on_log, info: DistInfo):
+def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log, info: DistInfo):
     _check_run_dir(run_dir, resume)
     ckpt = load_checkpoint(run_dir / "last.pt") if resume else None
+    init_ckpt = load_checkpoint(init) if init is not None and ckpt is None else None
+    if init_ckpt is not None and init_ckpt.get("kind") != KIND:
+        raise InputError("--init: not a detector checkpoint", path=init)
     if ckpt is not None:
         if ckpt.get("kind") != KIND:
             raise InputError("--resume: last.pt is not a detector run", path=run_dir / "last.pt")
@@ -143,6 +151,12 @@ def _train(config, dataset_dir: Path, run_dir: Path, resume: bool, on_log, info:
         raise InputError(
             f"--resume: last.pt is for objects {list(ckpt['obj_ids'])}, the dataset's are {list(obj_ids)}",
             path=run_dir / "last.pt",
+        )
+    if init_ckpt is not None and tuple(int(o) for o in init_ckpt["obj_ids"]) != obj_ids:
+        raise InputError(
+            f"--init: the checkpoint is for objects {list(init_ckpt['obj_ids'])}, the run for "
+            f"{list(obj_ids)}",
+            path=init,
         )
     missing = sorted(set(obj_ids) - set(known))
     if missing:
@@ -167,6 +181,15 @@ def _train(config, dataset_dir: Path, run_dir: Path, resume: bool, on_log, info:
     device = info.device
     torch.manual_seed(config.seed + info.rank)
     model = CenterNet(config.network, len(obj_ids)).to(device)
+    if init_ckpt is not None:
+        try:
+            model.load_state_dict(
+                {k: v.float() if v.is_floating_point() else v for k, v in init_ckpt["model"].items()}
+            )
+        except RuntimeError as e:
+            raise InputError(
+                f"--init: its weights do not fit this run's network ({str(e).splitlines()[0]})", path=init
+            ) from None
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -193,7 +216,12 @@ def _train(config, dataset_dir: Path, run_dir: Path, resume: bool, on_log, info:
     logs = None
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        resolved = {"dataset": str(dataset_dir), "obj_ids": list(obj_ids), "world_size": info.world_size}
+        resolved = {
+            "dataset": str(dataset_dir),
+            "init": None if init is None else str(init),
+            "obj_ids": list(obj_ids),
+            "world_size": info.world_size,
+        }
         atomic_write_text(
             run_dir / "config.yaml",
             yaml.safe_dump({**detector_config_to_dict(config), "resolved_for": resolved}, sort_keys=False),
