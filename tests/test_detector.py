@@ -248,6 +248,14 @@ def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny
         train_detector(cfg, tiny_train_dataset, tmp_path / "fresh", resume=True)
 
 
+def test_the_time_limit_stops_after_a_validation_of_the_last_weights(tiny_train_dataset, tmp_path):
+    cfg = dataclasses.replace(load_detector_config(TINY), time_limit_min=1e-6, val_every=100)
+    result = train_detector(cfg, tiny_train_dataset, tmp_path / "tl")
+    assert result.stopped == "time_limit" and result.step == 1
+    assert load_checkpoint(tmp_path / "tl" / "best.pt")["step"] == 1
+    assert not load_checkpoint(tmp_path / "tl" / "last.pt")["stopped"]  # resumable
+
+
 def test_init_starts_from_a_checkpoint_s_weights(tiny_run, tiny_train_dataset, tmp_path):
     cfg = dataclasses.replace(load_detector_config(TINY), max_steps=2, val_every=100)
     train_detector(cfg, tiny_train_dataset, tmp_path / "ft", init=tiny_run / "best.pt")

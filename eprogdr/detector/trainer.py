@@ -309,7 +309,15 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
             logs.write(step, values)
             if on_log is not None:
                 on_log(step, config.max_steps, values)
-        if step % config.val_every == 0 or step == config.max_steps:
+        if config.time_limit_min:
+            # rank 0's clock decides for every process, so that no process waits on a stopped one
+            over = torch.tensor(float(time.time() - t_start > 60 * config.time_limit_min), device=device)
+            if info.world_size > 1:
+                torch.distributed.broadcast(over, 0)
+            if over.item():
+                stopped = "time_limit"
+        # validated at the last step too when the time limit stops the run, so best.pt sees the last weights
+        if step % config.val_every == 0 or step == config.max_steps or stopped == "time_limit":
             improved = False
             if info.is_main:
                 metrics = validate_detector(model, ds, val_full, config, device)
@@ -337,13 +345,6 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
             state = payload()
             if info.is_main:
                 save_checkpoint(run_dir / "last.pt", state)
-        if stopped == "max_steps" and config.time_limit_min:
-            # rank 0's clock decides for every process, so that no process waits on a stopped one
-            over = torch.tensor(float(time.time() - t_start > 60 * config.time_limit_min), device=device)
-            if info.world_size > 1:
-                torch.distributed.broadcast(over, 0)
-            if over.item():
-                stopped = "time_limit"
         if stopped != "max_steps":
             break
     state = payload(finished=stopped != "time_limit")
