@@ -19,6 +19,9 @@ eprogdr=$bin/eprogdr
 
 resume() { [ -f "$1/last.pt" ] && echo --resume || true; }
 "$eprogdr" train --config "$config" --dataset "$dataset" --phase 1 --out "$run/phase1" $(resume "$run/phase1")
-"$eprogdr" train --config "$config" --dataset "$dataset" --phase 2 --init "$run/phase1/best.pt" \
+# Phase 2 starts from phase 1's last checkpoint: the end of its schedule (or where early stopping
+# stopped it), whose coordinates are the most trained; best.pt is chosen on the Patch-PnP pose, which
+# phase 2 does not use.
+"$eprogdr" train --config "$config" --dataset "$dataset" --phase 2 --init "$run/phase1/last.pt" \
     --out "$run/phase2" $(resume "$run/phase2")
 "$eprogdr" export --checkpoint "$run/phase2/best.pt" --out "$out" --overwrite
