@@ -10,7 +10,10 @@ per view, so a detection joins at most one object. Each object starts at the com
 members agree with (a consensus over all components, so a detection whose wrong mode is weighted
 highest does not set the initial pose), refined by the information-weighted mean of the agreeing
 components: a single detection's error can put the start outside the narrow basin that tight
-mixture components have, and the mixture solve does not recover from there.
+mixture components have, and the mixture solve does not recover from there. Only component pairs
+whose box centres allow them to agree are compared (``screened_distances``, a KD-tree over the
+label's world-frame centres): pairs within one instance and its close neighbours, not every pair
+of the label's detections; the results are those of comparing every pair.
 
 The same grouping and consensus are reused after RANSAC (``sceneopt.frontend.ransac``) with the edges it
 found and the cameras that ``sceneopt.frontend.initialization`` chained.
@@ -18,10 +21,12 @@ found and the cameras that ``sceneopt.frontend.initialization`` chained.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from eprogdr.geometry import adjoint, invert_pose, se3_exp, se3_log
 from sceneopt.frontend.components import corner_sigma
@@ -32,6 +37,8 @@ _CHUNK_ELEMENTS = 4_000_000
 #: Likelihood floor of a detection with no component at a candidate (about its outlier weight x the
 #: broad outlier density relative to an inlier's peak).
 _CONSENSUS_EPS = 1e-3
+#: Slack (m) on the centre screening so that a pair on the boundary is kept despite rounding.
+_SCREEN_EPS = 1e-9
 
 
 @dataclass(frozen=True)
@@ -75,13 +82,79 @@ def pairwise_component_distances(
     m, n = len(poses), len(other)
     a = np.repeat(poses, n, axis=0)
     b = np.tile(other, (m, 1, 1))
-    out = np.empty(m * n)
+    return paired_distances(a, b, corners, symmetries).reshape(m, n)
+
+
+def paired_distances(a: np.ndarray, b: np.ndarray, corners: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
+    """Symmetric distances of the pose pairs (a[k], b[k]) (N, 4, 4) each -> (N,), chunked over k."""
+    out = np.empty(len(a))
     rows = max(1, _CHUNK_ELEMENTS // max(1, len(symmetries) * 12))
-    for start in range(0, m * n, rows):
+    for start in range(0, len(a), rows):
         out[start : start + rows] = symmetric_distance(
             a[start : start + rows], b[start : start + rows], corners, symmetries
         )[0]
-    return out.reshape(m, n)
+    return out
+
+
+def centre_radius(corners: np.ndarray, symmetries: np.ndarray) -> float:
+    """How far a symmetry can move the box centre (0 for symmetries about axes through it)."""
+    c = corners.mean(0)
+    moved = symmetries[:, :3, :3] @ c + symmetries[:, :3, 3]
+    return float(np.max(np.linalg.norm(moved - c, axis=-1)))
+
+
+def screened_distances(
+    poses: np.ndarray,
+    corners: np.ndarray,
+    symmetries: np.ndarray,
+    reach: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    reach_max: float,
+    directed: bool = False,
+) -> np.ndarray:
+    """(M, M) symmetric distances between the poses (M, 4, 4), computed only where they can matter.
+
+    d(T1, T2) >= ‖c1 − c2‖ − r (the mean of the corner offsets is the centre offset, and a symmetry
+    moves the centre by at most r, :func:`centre_radius`), so a pair whose centres are farther apart
+    than its ``reach`` + r can never come within ``reach``: its entry is left at inf. ``reach(i, j)``
+    gives each candidate pair's reach (vectorized over index arrays; −inf: a pair the caller never
+    uses; it must be symmetric, as a gate is: pair (i < j) is screened by ``reach(i, j)`` in both
+    directions); ``reach_max`` bounds it. The candidates come from a KD-tree over the world-frame box
+    centres, so the symmetric distance is computed for the pairs near each other (the components of
+    one instance and of any instance or wrong mode close to it) instead of all M² pairs of the label
+    (every instance, outlier and far wrong mode against every other). Every entry that is computed
+    equals :func:`pairwise_component_distances`' (same poses, same order). Only the upper triangle
+    (i < j) is filled, unless ``directed``: then every kept pair both ways, and the diagonal.
+    """
+    m = len(poses)
+    out = np.full((m, m), np.inf)
+    if m == 0:
+        return out
+    c = corners.mean(0)
+    centres = poses[:, :3, :3] @ c + poses[:, :3, 3]
+    slack = centre_radius(corners, symmetries)
+    pairs = cKDTree(centres).query_pairs(reach_max + slack + _SCREEN_EPS, output_type="ndarray")
+    i, j = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+    lower = np.linalg.norm(centres[i] - centres[j], axis=-1) - slack
+    keep = lower <= reach(i, j) + _SCREEN_EPS
+    i, j = i[keep], j[keep]
+    if directed:
+        diag = np.arange(m)
+        i, j = np.concatenate([diag, i, j]), np.concatenate([diag, j, i])
+    if len(i):
+        out[i, j] = paired_distances(poses[i], poses[j], corners, symmetries)
+    return out
+
+
+def _pair_gate(
+    i: np.ndarray, j: np.ndarray, sigma: np.ndarray, view: np.ndarray, options: AssociationOptions
+) -> np.ndarray:
+    """The gate of the pairs (i, j), −inf for two poses of one view (never compared)."""
+    g = np.maximum(options.threshold, options.gate_sigmas * np.sqrt(sigma[i] ** 2 + sigma[j] ** 2))
+    return np.where(view[i] != view[j], g, -np.inf)
+
+
+def _max_gate(sigma: np.ndarray, options: AssociationOptions) -> float:
+    return float(max(options.threshold, options.gate_sigmas * np.sqrt(2.0) * sigma.max(initial=0.0)))
 
 
 def group_with_view_exclusivity(
@@ -131,9 +204,12 @@ def consensus_pose(
     weights = np.concatenate([[c.weight for c in det.components] for det in members])
     if len(members) == 1:
         return flat[0]
-    d = pairwise_component_distances(flat, corners, symmetries)  # (M, M)
     sig = np.concatenate([component_sigmas(det, corners) for det in members])
     gate = gates(sig, sig, options)
+    # (M, M); inf where the centres alone put a pair beyond its gate (its kernel is zero either way).
+    d = screened_distances(
+        flat, corners, symmetries, lambda i, j: gate[i, j], float(gate.max()), directed=True
+    )
     # Soft agreement: a Gaussian kernel in units of the pair's combined uncertainty, so the
     # candidate in the middle of the cluster beats an equally heavy one at its edge.
     scale = np.maximum(gate / max(options.gate_sigmas, 1.0), 1e-6)
@@ -210,13 +286,20 @@ def associate_known_cameras(
             continue
         flat = np.concatenate([world[i] for i in idx])
         starts = np.cumsum([0] + [len(world[i]) for i in idx[:-1]])
-        d = pairwise_component_distances(flat, corners[label], symmetries[label])
+        views = np.array([detections[i].view_id for i in idx])
         sig = np.concatenate([component_sigmas(detections[i], corners[label]) for i in idx])
+        owner = np.repeat(np.arange(len(idx)), [len(world[i]) for i in idx])
+        view_c = views[owner]
+        # A detection pair agrees when some component pair is within its gate, and its edge is their
+        # closest component pair: every component pair within the widest gate of the two detections
+        # is needed, no other (screened by the box centres: about linear in the views).
+        sig_det = np.maximum.reduceat(sig, starts)[owner]
+        reach = functools.partial(_pair_gate, sigma=sig_det, view=view_c, options=options)
+        d = screened_distances(flat, corners[label], symmetries[label], reach, _max_gate(sig_det, options))
         ratio = d / gates(sig, sig, options)
         # Detection level: the closest pair of components (rows/columns grouped by detection).
         det_r = np.minimum.reduceat(np.minimum.reduceat(ratio, starts, axis=0), starts, axis=1)
         det_d = np.minimum.reduceat(np.minimum.reduceat(d, starts, axis=0), starts, axis=1)
-        views = np.array([detections[i].view_id for i in idx])
         a, b = np.nonzero(np.triu(det_r < 1.0, 1) & (views[:, None] != views[None, :]))
         edges.extend((idx[i], idx[j], float(det_d[i, j])) for i, j in zip(a, b, strict=True))
     groups = group_with_view_exclusivity(len(detections), [d.view_id for d in detections], edges)

@@ -11,6 +11,7 @@ links views that RANSAC did not pair directly), each starting at its consensus c
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -24,7 +25,7 @@ from sceneopt.frontend.association import (
     component_poses,
     group_with_view_exclusivity,
     hypotheses_from_groups,
-    pairwise_component_distances,
+    screened_distances,
 )
 from sceneopt.frontend.ransac import PairLink
 from sceneopt.problem import ObjectHypothesis, SceneDetection
@@ -99,6 +100,14 @@ def chain_cameras(group: Sequence[int], links: Sequence[PairLink]) -> tuple[dict
     return poses, views[root]
 
 
+def _world_reach(
+    i: np.ndarray, j: np.ndarray, view: np.ndarray, group: np.ndarray, threshold: float
+) -> np.ndarray:
+    """The world-frame agreement threshold of component pairs (i, j): −inf (never compared) within
+    one view or across view groups."""
+    return np.where((view[i] != view[j]) & (group[i] == group[j]), threshold, -np.inf)
+
+
 def initialize_unknown_cameras(
     detections: Sequence[SceneDetection],
     view_ids: Sequence[int],
@@ -138,18 +147,23 @@ def initialize_unknown_cameras(
     world = [np.einsum("ij,cjk->cik", T_world_cam[d.view_id], component_poses(d)) for d in detections]
     # World-frame agreement inside each group, for views RANSAC did not pair directly. One batched
     # distance matrix per label (as in associate_known_cameras), not one call per detection pair:
-    # with many views the per-pair calls cost more than the RANSAC.
+    # with many views the per-pair calls cost more than the RANSAC. Only component pairs of two
+    # views of one group whose box centres allow a distance below the threshold are compared.
     for label in sorted({d.obj_id for d in detections}):
         idx = [k for k, d in enumerate(detections) if d.obj_id == label]
         if len(idx) < 2:
             continue
         flat = np.concatenate([world[i] for i in idx])
         starts = np.cumsum([0] + [len(world[i]) for i in idx[:-1]])
-        d = pairwise_component_distances(flat, corners[label], symmetries[label])
-        # Detection level: the closest pair of their components.
-        det_d = np.minimum.reduceat(np.minimum.reduceat(d, starts, axis=0), starts, axis=1)
         views = np.array([detections[i].view_id for i in idx])
         grp = np.array([group_of[v] for v in views])
+        owner = np.repeat(np.arange(len(idx)), [len(world[i]) for i in idx])
+        reach = functools.partial(
+            _world_reach, view=views[owner], group=grp[owner], threshold=world_threshold
+        )
+        d = screened_distances(flat, corners[label], symmetries[label], reach, world_threshold)
+        # Detection level: the closest pair of their components.
+        det_d = np.minimum.reduceat(np.minimum.reduceat(d, starts, axis=0), starts, axis=1)
         ok = (views[:, None] != views[None, :]) & (grp[:, None] == grp[None, :]) & (det_d < world_threshold)
         a, b = np.nonzero(np.triu(ok, 1))
         edges.extend((idx[i], idx[j], float(det_d[i, j])) for i, j in zip(a, b, strict=True))

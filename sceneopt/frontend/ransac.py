@@ -38,7 +38,7 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
-from sceneopt.frontend.association import component_poses, component_sigmas
+from sceneopt.frontend.association import centre_radius, component_poses, component_sigmas
 from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.problem import SceneDetection
 
@@ -123,13 +123,6 @@ def _candidates(dets: Sequence[SceneDetection], corners: Mapping[int, np.ndarray
     )
 
 
-def _centre_radius(corners: np.ndarray, symmetries: np.ndarray) -> float:
-    """How far a symmetry can move the box centre (0 for symmetries about axes through it)."""
-    c = corners.mean(0)
-    moved = symmetries[:, :3, :3] @ c + symmetries[:, :3, 3]
-    return float(np.max(np.linalg.norm(moved - c, axis=-1)))
-
-
 def _greedy_one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list[tuple[int, int, float]]:
     used_a: set[int] = set()
     used_b: set[int] = set()
@@ -199,9 +192,7 @@ def _ransac_candidates(
             keep = np.append(keep, len(H) - 1)
         H = H[keep]
 
-    radius = {
-        int(lab): _centre_radius(corners[int(lab)], symmetries[int(lab)]) for lab in np.unique(ca.label)
-    }
+    radius = {int(lab): centre_radius(corners[int(lab)], symmetries[int(lab)]) for lab in np.unique(ca.label)}
     slack = np.array([radius.get(int(lab), 0.0) for lab in ca.label[ma]])
     gate = np.maximum(
         options.threshold, options.gate_sigmas * np.sqrt(ca.sigma[ma] ** 2 + cb.sigma[mb] ** 2)
