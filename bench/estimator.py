@@ -55,7 +55,8 @@ def run(args) -> dict:
     torch.set_num_threads(args.threads)
     ds = BopDataset(args.dataset)
     models = ds.models()
-    eval_pts = {o: m.vertices[:: max(len(m.vertices) // 1000, 1)] for o, m in models.items()}
+    # BOP's dense evaluation models (a coarse mesh, e.g. a box's 8 corners, would make ADI meaningless)
+    eval_pts = {o: m.vertices[:: max(len(m.vertices) // 2000, 1)] for o, m in ds.eval_models().items()}
     syms = {o: symmetry_transforms(m) for o, m in models.items()}
     opts = EstimatorOptions(num_samples=args.num_samples)
     est1 = Estimator.from_checkpoint(args.phase1, device="cpu", options=opts, models=models)
