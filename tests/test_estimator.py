@@ -115,7 +115,11 @@ def test_a_checkpoint_for_other_objects_is_refused(estimator, dataset):
         scaled.bbox_size * 1000,
         scaled.symmetries_discrete,
     )
-    with pytest.raises(InputError, match=r"object 1: model box \[139.0, 50.0, 130.0\] m, the checkpoint.s \[0.139, 0.05, 0.13\] m \(another mesh, or other units\)"):
+    with pytest.raises(
+        InputError,
+        match=r"object 1: model box \[139.0, 50.0, 130.0\] m, the checkpoint.s \[0.139, 0.05, 0.13\] m "
+        r"\(another mesh, or other units\)",
+    ):
         estimator.check_models(models)
 
 
