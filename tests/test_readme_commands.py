@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,10 @@ def test_the_block_is_found():
         ["eprogdr", "eval"],
         ["sceneopt", "simulate"],
         ["sceneopt", "optimize"],
+        ["eprogdr", "train"],
+        ["eprogdr", "train"],
+        ["eprogdr", "export"],
+        ["eprogdr", "predict"],
         ["sceneopt", "run"],
         ["sceneopt", "view"],
     ]
@@ -42,6 +47,7 @@ def test_the_block_is_found():
 
 @pytest.mark.slow
 def test_readme_commands_run_as_written(tmp_path):
+    shutil.copytree(ROOT / "configs", tmp_path / "configs")  # the block runs from the checkout's root
     for cmd in readme_commands():
         argv = shlex.split(cmd)
         if argv[:2] == ["eprogdr", "eval"]:
@@ -54,3 +60,4 @@ def test_readme_commands_run_as_written(tmp_path):
         assert r.returncode == 0, f"{cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
     assert (tmp_path / "fused" / "scene.json").is_file() and (tmp_path / "scores.json").is_file()
     assert (tmp_path / "scene" / "sceneopt_run.json").is_file()
+    assert (tmp_path / "model.pt").is_file() and (tmp_path / "dists.npz").is_file()
