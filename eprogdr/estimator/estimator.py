@@ -263,10 +263,10 @@ class Estimator:
         out_all: list[PoseDistribution | None] = []
         step = self.options.max_batch
         for start in range(0, len(detections), step):
-            out_all += self._predict_chunk(image, K, detections[start : start + step], depth)
+            out_all += self._predict_chunk(image, K, detections[start : start + step], depth, start)
         return out_all
 
-    def _predict_chunk(self, image, K, detections, depth) -> list[PoseDistribution | None]:
+    def _predict_chunk(self, image, K, detections, depth, offset: int) -> list[PoseDistribution | None]:
         o = self.options
         out, batch, crops = self.forward(image, K, detections)
         mask = mask_probability(out.head.mask_visib).flatten(1)  # (B, N)
@@ -276,8 +276,9 @@ class Estimator:
         T_net[:, :3, :3], T_net[:, :3, 3] = out.R, out.t
         # Filtered correspondences only choose the start; a RoI whose mask keeps too few points falls back
         # to the Patch-PnP pose there (EPnP on all points still competes inside pose_distribution).
-        init = solve_pnp(out.x3d, out.x2d, w_init, batch["K"], candidates=T_net[None]).T_cam_obj
-        cands = torch.stack([init, T_net]) if o.use_patch_pnp else init[None]
+        net_cands = T_net[None] if o.use_patch_pnp else None
+        init = solve_pnp(out.x3d, out.x2d, w_init, batch["K"], candidates=net_cands).T_cam_obj
+        cands = init[None] if net_cands is None else torch.cat([init[None], net_cands])
         gen = torch.Generator(device=self.device).manual_seed(o.seed)
         dists = pose_distribution(
             out.x3d,
@@ -296,7 +297,9 @@ class Estimator:
         result: list[PoseDistribution | None] = []
         for i, dist in enumerate(dists):
             if dist is None and o.on_invalid == "raise":
-                raise InputError(f"detection {i}: no valid pose from its correspondences", field="detections")
+                raise InputError(
+                    f"detection {offset + i}: no valid pose from its correspondences", field="detections"
+                )
             if dist is not None and depth is not None:
                 dist = self._refine(dist, depth, K, crops[i], out, mask, i, detections[i].obj_id)
             result.append(dist)
