@@ -740,6 +740,15 @@ def run(
         notes.append(f"{len(invalid)} detection(s) gave no valid pose and were left out")
     if not dists:
         notes.append("no detection gave a pose distribution: the scene is empty")
+    for s in solved:
+        kept, dropped = len(s.estimate.objects), len(s.report.dropped)
+        if dropped >= 3 and dropped > kept:
+            notes.append(
+                f"scene {s.problem.scene_id}: {dropped} of {kept + dropped} fused objects were seen in one "
+                f"view only and dropped (--min-views {options.min_views}): the views' distributions rarely "
+                "agree (broad or wrong samples from the estimator, or views that share few objects); "
+                "--min-views 1 keeps them"
+            )
 
     # write
     t0 = time.perf_counter()
