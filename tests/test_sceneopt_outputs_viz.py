@@ -13,7 +13,15 @@ from rerun.chunk import RrdReader
 from eprogdr.bop.records import ObjectModel
 from eprogdr.distribution import PoseDistribution
 from eprogdr.geometry import invert_pose, make_pose, se3_exp
-from sceneopt.outputs.viz import TIMELINE, VizOptions, save_scenes_rrd, scene_root, visible_ellipsoid
+from sceneopt.outputs.viz import (
+    TIMELINE,
+    VizOptions,
+    _scene_eye,
+    save_scenes_rrd,
+    scene_blueprint,
+    scene_root,
+    visible_ellipsoid,
+)
 from sceneopt.problem import MixtureComponent, ObjectHypothesis, SceneDetection, SceneProblem, View
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
@@ -234,3 +242,41 @@ def test_visible_ellipsoid_states_its_magnification():
     assert mag == 10 and np.allclose(halves, 0.03)
     halves, _, mag = visible_ellipsoid(np.eye(3) * 1e-4, sigma=3.0, min_size=0.01)
     assert mag == 1 and np.allclose(halves, 0.03)
+
+
+def test_blueprint_opens_on_the_solver_timeline_framed_on_the_objects():
+    """Poses are logged on the solver timeline only: on any other the scene collapses to the origin.
+    The 3D view starts 80 % of the way from the objects to the first camera, looking at them."""
+    problem, estimate, *_ = _scene()
+    assert scene_blueprint([(problem, estimate)]).time_panel.timeline == TIMELINE
+    eye = _scene_eye(estimate)
+    target = np.mean([o.T_world_obj[:3, 3] for o in estimate.objects], axis=0)
+    cam = min(estimate.cameras, key=lambda c: c.view_id).T_world_cam
+    np.testing.assert_allclose(
+        eye.position.as_arrow_array().to_pylist()[0], target + 0.8 * (cam[:3, 3] - target)
+    )
+    np.testing.assert_allclose(eye.look_target.as_arrow_array().to_pylist()[0], target)
+    np.testing.assert_allclose(eye.eye_up.as_arrow_array().to_pylist()[0], -cam[:3, 1], atol=1e-7)
+    assert _scene_eye(dataclasses.replace(estimate, objects=())) is None
+
+
+def test_only_the_object_labels_are_drawn(tmp_path):
+    """Components, GT boxes, 2D boxes and ellipsoids keep their labels for hover but do not draw
+    them (drawn, they buried the objects and the images); the object's label states the σ level."""
+    problem, estimate, _, T_world_obj, _ = _scene()
+    gt = {7: [(3, T_world_obj)]}
+    path = save_scenes_rrd(tmp_path / "l.rrd", [(problem, estimate)], models={3: _model()}, ground_truth=gt)
+    store = RrdReader(path).store()
+    root = f"/{scene_root(7)}/world"
+    hidden = {
+        f"{root}/cameras/view_000001/detections/det_00000/components": "Points3D",
+        f"{root}/ground_truth/gt_0000/box": "Boxes3D",
+        f"{root}/cameras/view_000001/pinhole/boxes": "Boxes2D",
+        f"{root}/objects/obj_0000/covariance": "Ellipsoids3D",
+    }
+    for entity, archetype in hidden.items():
+        rows = _column(store, entity, f"{archetype}:show_labels")
+        assert rows and rows[0][f"{archetype}:show_labels"] == [False], entity
+        assert _column(store, entity, f"{archetype}:labels"), entity
+    label = _column(store, f"{root}/objects/obj_0000/box", "Boxes3D:labels")[0]["Boxes3D:labels"][0]
+    assert label.endswith("3σ") or "3σ ×" in label

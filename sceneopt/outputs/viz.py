@@ -17,8 +17,10 @@ Entity layout, per scene (``root = scene_{scene_id:06d}``), world frame Z up:
   in the estimate's world frame.
 - ``{root}/summary``: a markdown text document with the scene's objects and cameras.
 
-The recording carries a blueprint: one tab per scene with its 3D view and one image view per camera,
-so scenes never overlap. Each recording has its own id, so a second run opened in a running viewer
+The recording carries a blueprint, sent active: one tab per scene with its 3D view (starting near the
+first camera, looking at the objects) and one image view per camera, so scenes never overlap; the
+time panel opens on ``solver_step``. Only the objects' labels (label, index, score and the
+ellipsoids' σ level) are drawn; the components', the boxes' and the ground truth's show on hover. Each recording has its own id, so a second run opened in a running viewer
 does not merge into the first. The solver history goes on the ``solver_step`` sequence timeline
 (0 = initial state), so the optimization can be scrubbed. Files are written atomically.
 """
@@ -206,6 +208,9 @@ def log_scene(
                 array_format=rr.Box2DFormat.XYWH,
                 colors=[label_color(o) for o, _, _ in items],
                 labels=[f"obj {o} ({sc:.2f})" for o, _, sc in items],
+                # On hover only: drawn, the labels of a view's boxes covered its image (the colour
+                # already says the label).
+                show_labels=False,
             ),
             static=True,
         )
@@ -224,6 +229,9 @@ def log_scene(
                     colors=np.tile(color, (len(means), 1)),
                     radii=0.006,
                     labels=[f"obj {det.obj_id} w={c.weight:.2f}" for c in det.components],
+                    # Shown on hover: drawn, one label per component of every detection buried the
+                    # scene's objects (a headless screenshot of the web viewer).
+                    show_labels=False,
                 ),
                 static=True,
             )
@@ -251,21 +259,23 @@ def log_scene(
             center = np.asarray(model.bbox_min, dtype=np.float64) + half
         else:
             half, center = np.full(3, 0.02), np.zeros(3)
-        rec.log(
-            f"{obj}/box",
-            rr.Boxes3D(
-                centers=[center],
-                half_sizes=[half],
-                colors=[color],
-                labels=[f"obj {est.obj_id} #{est.object_index} ({est.score:.2f})"],
-            ),
-            static=True,
-        )
+        ellipsoid = None
+        label = f"obj {est.obj_id} #{est.object_index} ({est.score:.2f})"
         if est.covariance is not None:
             halves, quat, mag = visible_ellipsoid(
                 np.asarray(est.covariance)[3:, 3:], options.ellipsoid_sigma, options.ellipsoid_min_size
             )
             level = f"{options.ellipsoid_sigma:g}σ translation" + (f" ×{mag}" if mag > 1 else "")
+            ellipsoid = (halves, quat, level)
+            # The σ level (and the magnification) is stated in the label that is drawn: the box's.
+            label += f" {options.ellipsoid_sigma:g}σ" + (f" ×{mag}" if mag > 1 else "")
+        rec.log(
+            f"{obj}/box",
+            rr.Boxes3D(centers=[center], half_sizes=[half], colors=[color], labels=[label]),
+            static=True,
+        )
+        if ellipsoid is not None:
+            halves, quat, level = ellipsoid
             rec.log(
                 f"{obj}/covariance",
                 rr.Ellipsoids3D(
@@ -273,7 +283,9 @@ def log_scene(
                     quaternions=[rr.Quaternion(xyzw=quat)],
                     colors=[color],
                     labels=[level],
-                    fill_mode=rr.components.FillMode.Solid,
+                    # A wireframe: a solid ellipsoid magnified past the object's size hid its mesh.
+                    fill_mode=rr.components.FillMode.MajorWireframe,
+                    show_labels=False,
                 ),
                 static=True,
             )
@@ -289,8 +301,14 @@ def log_scene(
             half, center = np.full(3, 0.02), np.zeros(3)
         rec.log(
             f"{gt}/box",
+            # Grey and unlabelled in the view (the label shows on hover): a drawn label per instance
+            # beside each estimate's doubled the labels over the objects.
             rr.Boxes3D(
-                centers=[center], half_sizes=[half], colors=[[160, 160, 160]], labels=[f"GT obj {obj_id}"]
+                centers=[center],
+                half_sizes=[half],
+                colors=[[160, 160, 160]],
+                labels=[f"GT obj {obj_id}"],
+                show_labels=False,
             ),
             static=True,
         )
@@ -334,10 +352,30 @@ def _summary_markdown(estimate: SceneEstimate) -> str:
     return "\n".join(lines)
 
 
+def _scene_eye(estimate: SceneEstimate) -> rrb.EyeControls3D | None:
+    """The 3D view's starting eye: on the line from the objects' centroid to the first camera, 80 % of
+    the way (past that camera's image plane, so its frustum is behind the eye), looking at the
+    centroid with that camera's up. The objects then fill about as much of the view as of its image.
+
+    The viewer's own framing takes in every camera frustum, and the objects (a few cm each, a metre
+    away) end up a small cluster in the middle of the view (a headless screenshot of the web viewer).
+    """
+    objs = [np.asarray(o.T_world_obj, dtype=np.float64)[:3, 3] for o in estimate.objects]
+    if not estimate.cameras or not objs:
+        return None
+    T = np.asarray(min(estimate.cameras, key=lambda c: c.view_id).T_world_cam, dtype=np.float64)
+    target = np.mean(objs, axis=0)
+    eye = target + 0.8 * (T[:3, 3] - target)
+    if np.linalg.norm(eye - target) < 1e-6:
+        return None
+    # Camera frames are RDF: the camera's y axis points down its image.
+    return rrb.EyeControls3D(position=eye, look_target=target, eye_up=-T[:3, 1])
+
+
 def scene_blueprint(scenes: Sequence[tuple[SceneProblem, SceneEstimate]]) -> rrb.Blueprint:
     """One tab per scene: its 3D view beside a grid of its cameras' image views."""
     tabs = []
-    for problem, _ in scenes:
+    for problem, estimate in scenes:
         root = scene_root(problem.scene_id)
         images = [
             rrb.Spatial2DView(
@@ -347,13 +385,19 @@ def scene_blueprint(scenes: Sequence[tuple[SceneProblem, SceneEstimate]]) -> rrb
         ]
         tabs.append(
             rrb.Horizontal(
-                rrb.Spatial3DView(origin=f"/{root}/world", name=f"scene {problem.scene_id}"),
+                rrb.Spatial3DView(
+                    origin=f"/{root}/world",
+                    name=f"scene {problem.scene_id}",
+                    eye_controls=_scene_eye(estimate),
+                ),
                 rrb.Grid(*images, name=f"scene {problem.scene_id} images") if images else rrb.Grid(),
                 column_shares=[3, 2],
                 name=f"scene {problem.scene_id}",
             )
         )
-    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+    # The time panel opens on the solver timeline: every pose is logged on it (per solver step), so
+    # on any other timeline (the viewer picks log_time first) objects and cameras sit at the origin.
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=TIMELINE), collapse_panels=False)
 
 
 def ground_truth_in_estimate_frame(scene: Scene, estimate: SceneEstimate) -> list[tuple[int, np.ndarray]]:
@@ -412,7 +456,10 @@ def save_scenes_rrd(
     rec = rr.RecordingStream(options.app_id, recording_id=recording_id)
     rec.set_log_time_enabled(False)
     memory = rec.memory_recording()
-    rec.send_blueprint(scene_blueprint(scenes), make_active=False, make_default=True)
+    # Active, not only the default: a viewer that already shows this app keeps its active layout and
+    # would lay out the new scenes by its heuristics (one 3D view holding every scene, the boxes apart
+    # from their image), as a headless screenshot of the web viewer showed.
+    rec.send_blueprint(scene_blueprint(scenes), make_active=True, make_default=True)
     for problem, estimate in scenes:
         gt = None if ground_truth is None else ground_truth.get(problem.scene_id)
         bx = None if boxes is None else boxes.get(problem.scene_id, [])
