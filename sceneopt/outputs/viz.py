@@ -21,8 +21,9 @@ The recording carries a blueprint, sent active: one tab per scene with its 3D vi
 first camera, looking at the objects) and one image view per camera, so scenes never overlap; the
 time panel opens on ``solver_step``. Only the objects' labels (label, index, score and the
 ellipsoids' σ level) are drawn; the components', the boxes' and the ground truth's show on hover.
-Each recording has its own id, so a second run opened in a running viewer does not merge into the first. The solver history goes on the ``solver_step`` sequence timeline
-(0 = initial state), so the optimization can be scrubbed. Files are written atomically.
+Each recording has its own id, so a second run opened in a running viewer does not merge into the first.
+The solver history goes on the ``solver_step`` sequence timeline (0 = initial state), so the
+optimization can be scrubbed. Files are written atomically.
 """
 
 from __future__ import annotations
