@@ -51,6 +51,18 @@ def test_shapes_through_the_network(net):
     assert torch.allclose(out.R @ out.R.transpose(1, 2), torch.eye(3).expand(3, 3, 3), atol=1e-5)
 
 
+def test_a_bfloat16_autocast_leaves_the_outputs_and_the_pose_decoding_in_float32(net):
+    ref = net(**_inputs(3))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(**_inputs(3))
+    for name in ("rot6d", "site", "R", "t", "x3d", "w2d"):
+        assert getattr(out, name).dtype == torch.float32, name
+    assert out.head.xyz.dtype == torch.float32
+    # the decoding of the (bfloat16-rounded) Patch-PnP outputs is exact to float32
+    assert torch.allclose(out.R @ out.R.transpose(1, 2), torch.eye(3).expand(3, 3, 3), atol=1e-5)
+    assert torch.allclose(out.head.xyz, ref.head.xyz, atol=0.05)
+
+
 def test_x3d_is_denormalised_with_each_rois_own_object(net):
     out = net(**_inputs(3))
     for i in range(3):

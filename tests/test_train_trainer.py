@@ -164,6 +164,9 @@ def test_config_files_name_the_bad_option(tmp_path):
     p.write_text("network: {input_res: 100}\n")
     with pytest.raises(InputError, match="network.input_res: expected a multiple of 32"):
         load_config(p)
+    p.write_text("precision: float16\n")
+    with pytest.raises(InputError, match=r"c.yaml: precision: expected one of \['float32', 'bfloat16'\]"):
+        load_config(p)
 
 
 def test_two_processes_see_the_global_batches_of_one():

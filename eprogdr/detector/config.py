@@ -13,7 +13,7 @@ from typing import Any
 
 from eprogdr.errors import InputError
 from eprogdr.text_files import load_mapping
-from eprogdr.train.config import OptimConfig, _build, config_to_dict
+from eprogdr.train.config import OptimConfig, Precision, _build, check_precision, config_to_dict
 
 
 def _positive_int(obj: Any, *names: str) -> None:
@@ -125,7 +125,7 @@ class DetectorTrainConfig:
     optim: OptimConfig = OptimConfig(lr=2e-3, weight_decay=1e-4, warmup_steps=100, anneal_point=0.6)
     losses: DetectorLossWeights = DetectorLossWeights()
     optimizer: str = "adamw"
-    precision: str = "float32"
+    precision: Precision = "float32"
     channels_last: bool = False
     batch_size: int = 16
     max_steps: int = 3000
@@ -151,8 +151,7 @@ class DetectorTrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise InputError(f"expected an integer >= 0, got {v!r}", field=name)
-        if self.precision not in ("float32", "bfloat16"):
-            raise InputError(f"expected 'float32' or 'bfloat16', got {self.precision!r}", field="precision")
+        check_precision(self.precision)
         if not 0.0 < self.val_iou <= 1.0:
             raise InputError(f"expected a number in (0, 1], got {self.val_iou!r}", field="val_iou")
         if not self.time_limit_min >= 0:

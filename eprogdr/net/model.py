@@ -13,6 +13,7 @@ N = R². The per-object normalisation (bbox min and size) is a buffer: checkpoin
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,11 @@ def spatial_softmax_weights(
     b, _, R, _ = logits.shape
     w = torch.softmax(logits.flatten(2), dim=-1).transpose(1, 2)  # (B, N, 2)
     return w * scale[:, None, :] / (crop_scale / R)[:, None, None]
+
+
+def _float32(head: HeadOutput) -> HeadOutput:
+    fields = dataclasses.fields(head)
+    return dataclasses.replace(head, **{f.name: getattr(head, f.name).float() for f in fields})
 
 
 class EProGDR(nn.Module):
@@ -94,19 +100,25 @@ class EProGDR(nn.Module):
         """roi_img (B, 3, I, I) in [0, 1]; class_index (B,); coord2d (B, 2, R, R); x2d (B, N, 2) px;
         center, box_wh (B, 2) px; zoom (B,) = R / s; scale (B,) = s px; K (B, 3, 3)."""
         feats = self.backbone(roi_img)[-1]
-        head = self.head(feats, class_index)
+        head = _float32(self.head(feats, class_index))
         lo = self.bbox_min[class_index][:, :, None, None]
         size = self.bbox_size[class_index][:, :, None, None]
         xyz_m = head.xyz * size + lo
         attention = torch.softmax(head.region[:, 1:], dim=1)
-        rot6d, site = self.patch_pnp(xyz_m, coord2d, attention)
+        rot6d, site = (x.float() for x in self.patch_pnp(xyz_m, coord2d, attention))
+        # Under a bfloat16 autocast (training's ``precision``) the convolutions above run in bfloat16;
+        # the pose decoding stays float32: an 8-bit mantissa would cost about 0.5° of rotation.
+        with torch.autocast(roi_img.device.type, enabled=False):
+            return self._decode(head, xyz_m, rot6d, site, x2d, center, box_wh, zoom, scale, K)
+
+    def _decode(self, head, xyz_m, rot6d, site, x2d, center, box_wh, zoom, scale, K) -> NetworkOutput:
         R_allo = rot6d_to_matrix(rot6d)
         t = site_to_translation(site, center, box_wh, zoom, K)
         # The ray through the predicted centre, not t/|t|: defined for any predicted depth, even ≤ 0 early on.
         c = center + site[:, :2] * box_wh
         ray = torch.linalg.solve(K, torch.cat([c, torch.ones_like(c[:, :1])], -1)[..., None])[..., 0]
         R = ray_rotation(ray) @ R_allo
-        b = roi_img.shape[0]
+        b = xyz_m.shape[0]
         return NetworkOutput(
             head=head,
             rot6d=rot6d,

@@ -21,6 +21,14 @@ from eprogdr.net.config import NetworkConfig
 from eprogdr.text_files import load_mapping
 
 Phase = Literal[1, 2]
+Precision = Literal["float32", "bfloat16"]
+"""The network forward's precision in training: ``bfloat16`` autocasts it (weights, losses, optimizer and
+the pose decoding stay float32); fast on CPUs with AMX or AVX512-BF16 and on recent GPUs."""
+
+
+def check_precision(value: Any, field: str = "precision") -> None:
+    if value not in typing.get_args(Precision):
+        raise InputError(f"expected one of {list(typing.get_args(Precision))}, got {value!r}", field=field)
 
 
 @dataclass(frozen=True)
@@ -73,7 +81,8 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class PhaseConfig:
-    """One training phase. ``batch_size`` is the global batch (split over processes)."""
+    """One training phase. ``batch_size`` is the global batch (split over processes); ``patience``: stop
+    after this many validations without a better ADD(-S) 0.1d (0: never)."""
 
     batch_size: int = 48
     max_steps: int = 10000
@@ -93,7 +102,8 @@ class TrainConfig:
     scenes); val_max_rois caps the validation RoIs. num_workers: data-loader processes (0: in the
     training process). threads: torch intra-op threads per process (0: torch's default).
     time_limit_min: stop (with a checkpoint) after this many minutes of training, 0 = none.
-    num_model_points: points of the point-matching loss (3000 published).
+    num_model_points: points of the point-matching loss (3000 published). precision: see
+    :data:`Precision`; channels_last: NHWC tensors (faster convolutions on CPU).
     """
 
     network: NetworkConfig = NetworkConfig()
@@ -110,7 +120,12 @@ class TrainConfig:
     seed: int = 0
     time_limit_min: float = 0.0
     num_model_points: int = 3000
+    precision: Precision = "float32"
+    channels_last: bool = False
     object_ids: tuple[int, ...] | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision)
 
     def phase(self, phase: int) -> PhaseConfig:
         return self.phase1 if phase == 1 else self.phase2

@@ -95,8 +95,13 @@ def _to(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _forward(model, batch: dict[str, torch.Tensor]) -> NetworkOutput:
-    return model(**{k: batch[k] for k in NET_INPUTS})
+def _forward(model, batch: dict[str, torch.Tensor], config: TrainConfig) -> NetworkOutput:
+    inputs = {k: batch[k] for k in NET_INPUTS}
+    if config.channels_last:
+        inputs["roi_img"] = inputs["roi_img"].contiguous(memory_format=torch.channels_last)
+    device = inputs["roi_img"].device.type
+    with torch.autocast(device, dtype=torch.bfloat16, enabled=config.precision == "bfloat16"):
+        return model(**inputs)
 
 
 def _rng_state(gen: torch.Generator) -> dict[str, Any]:
@@ -132,6 +137,7 @@ def validate(
     objects: ObjectTensors,
     geoms: dict,
     device: torch.device,
+    config: TrainConfig,
 ) -> dict[str, float]:
     """Dense losses and ADD(-S) 0.1d of the phase's pose (Patch-PnP, or the EPro-PnP mode)."""
     model.eval()
@@ -144,7 +150,7 @@ def validate(
     T_est, T_gt, ids = [], [], []
     for batch in loader:
         batch = _to(batch, device)
-        out = _forward(model, batch)
+        out = _forward(model, batch, config)
         _, terms = total_loss(dense, out, batch, objects)
         b = batch["roi_img"].shape[0]
         for k, v in terms.items():
@@ -290,6 +296,8 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     ).to(device)
     if init_ckpt is not None:
         model.load_state_dict(init_ckpt["model"])
+    if config.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     set_trainable(model, phase)
     epro = EProPnP(EProPnPOptions()).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -395,7 +403,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         t0 = time.perf_counter()
         wait_time += t0 - t_wait
         batch = _to(keys_batch, device)
-        out = _forward(ddp, batch)
+        out = _forward(ddp, batch, config)
         pnp_out = None
         if phase == 2:
             y_gt = matrix_to_yvec(batch["T_cam_obj"])
@@ -439,7 +447,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         if step % pcfg.val_every == 0 or step == pcfg.max_steps:
             improved = False
             if info.is_main:
-                metrics = validate(model, val_loader, phase, pcfg, objects, geoms, device)
+                metrics = validate(model, val_loader, phase, pcfg, objects, geoms, device, config)
                 metric = metrics["val/add_s_0.1d"]
                 improved = metric > best
                 if improved:
@@ -459,7 +467,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
                 if improved:
                     save_checkpoint(run_dir / "best.pt", state)
                 save_checkpoint(run_dir / "last.pt", state)
-            if bad_vals >= pcfg.patience:
+            if pcfg.patience and bad_vals >= pcfg.patience:
                 stopped = "early_stop"
         elif step % pcfg.checkpoint_every == 0:
             state = payload()
