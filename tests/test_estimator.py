@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from eprogdr.bop.dataset import BopDataset, load_rgb
+from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.results import read_results_csv
 from eprogdr.cli import app as eprogdr_app
@@ -18,7 +19,7 @@ from eprogdr.distribution import PoseDistribution, load_distributions
 from eprogdr.errors import InputError
 from eprogdr.estimator import DEMO, Estimator, EstimatorOptions
 from eprogdr.estimator.dataset_predict import ground_truth_detections
-from eprogdr.estimator.depth_refine import depth_refine_translation, translate_distribution
+from eprogdr.estimator.depth_refine import depth_refine_translation
 from eprogdr.render import RenderInstance, render_depth, render_scene
 from eprogdr.sources import DistributionSource
 
@@ -145,23 +146,35 @@ def test_depth_refinement_recovers_the_depth_and_moves_every_sample():
 
     R = 16
     xyz = render_scene([RenderInstance(mesh, T_true, 0)], crop_intrinsics(K, crop, R), R, R, amodal=False).xyz
-    dt = depth_refine_translation(T_est, mesh, depth, K, crop, xyz.transpose(2, 0, 1), np.ones((R, R)), res=R)
-    assert np.linalg.norm(T_est[:3, 3] + dt - T_true[:3, 3]) < 0.004
-    samples = np.tile(T_est, (3, 1, 1))
-    dist = PoseDistribution(
-        obj_id=1,
-        score=1.0,
-        bbox=np.zeros(4),
-        mode=T_est,
-        covariance=np.eye(6) * 1e-4,
-        samples=samples,
-        log_weights=np.log(np.full(3, 1 / 3)),
-        log_density=np.zeros(3),
-        cost_at_mode=0.0,
-    )
-    moved = translate_distribution(dist, dt)
-    assert np.allclose(moved.samples[:, :3, 3], T_est[:3, 3] + dt) and np.allclose(moved.log_density, 0)
-    assert np.allclose(moved.mode[:3, :3], T_est[:3, :3])
+    xyz = xyz.transpose(2, 0, 1)
+    ref = depth_refine_translation(T_est, mesh, depth, K, crop, xyz, np.ones((R, R)), res=R)
+    assert np.linalg.norm(T_est[:3, 3] + ref.dt - T_true[:3, 3]) < 0.004
+    # the exact mesh at the right rotation: the residuals are zero, the floor is the measurement's sigma
+    assert ref.sigma == 0.005
+    tilted = T_est.copy()
+    tilted[:3, :3] = Rotation.from_euler("x", 40, degrees=True).as_matrix()
+    ref_tilted = depth_refine_translation(tilted, mesh, depth, K, crop, xyz, np.ones((R, R)), res=R)
+    assert ref_tilted.sigma > 0.005  # a wrong rotation: the surfaces disagree, the depth is less sure
+    empty = depth_refine_translation(T_est, mesh, np.zeros_like(depth), K, crop, xyz, np.ones((R, R)), res=R)
+    assert np.array_equal(empty.dt, np.zeros(3)) and empty.sigma == np.inf
+
+
+def test_with_depth_the_samples_are_conditioned_on_it_not_moved_with_the_mode(estimator, dataset):
+    rec, _, dets = _image(dataset)
+    rgb, depth = load_rgb(rec), load_depth(rec)
+    mono = estimator.predict(rgb, rec.camera.K, dets)
+    fused = estimator.predict(rgb, rec.camera.K, dets, depth)
+    pairs = [(a, b) for a, b in zip(mono, fused, strict=True) if a is not None and b is not None]
+    assert pairs
+    def depth_sd(d):
+        w, z = np.exp(d.log_weights), d.samples[:, 2, 3]
+        return float(np.sqrt(np.sum(w * (z - np.sum(w * z)) ** 2)))
+
+    for a, b in pairs:
+        # image and depth together are at least as sure of the depth as the image alone (up to the
+        # sampling noise of 32 samples), and never spread over metres
+        assert depth_sd(b) <= 1.5 * depth_sd(a) + 1e-3 and depth_sd(b) < 0.1
+        assert b.cost_at_mode >= 0 and np.isfinite(b.log_density).any()
 
 
 def test_predict_writes_a_file_that_sceneopt_optimize_takes(

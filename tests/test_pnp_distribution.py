@@ -15,11 +15,13 @@ from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose, se3_log, so3_exp
 from eprogdr.pnp.distribution import (
     LOG_HAAR_MASS,
+    DepthPrior,
     DistributionOptions,
     hdr_level,
     hdr_levels,
     log_density_at,
     pose_distribution,
+    posterior_mode,
     sample_posterior,
 )
 from eprogdr.pnp.pose_vector import yvec_to_matrix
@@ -220,3 +222,58 @@ def test_hdr_levels_refuse_nan_poses_and_accept_tensors_with_grad():
     with pytest.raises(InputError, match="NaN or inf") as e:
         log_density_at(bad, x3d, x2d, w2d, K, torch.zeros(2, dtype=F64))
     assert e.value.field == "T_cam_obj"
+
+
+def test_a_depth_prior_conditions_the_samples_on_the_measured_depth():
+    # noisy correspondences: the image alone leaves depth the least certain direction
+    x3d, x2d, w2d, K, y_true = make_problem(2, 32, sigma=2.0, seed=5)
+    gen = lambda: torch.Generator().manual_seed(4)  # noqa: E731
+    mode = posterior_mode(x3d, x2d, w2d, K)
+    z_true, sigma = y_true[:, 2], 0.002
+    prior = DepthPrior(z_true, torch.tensor([sigma, math.inf], dtype=F64))
+    mono = pose_distribution(x3d, x2d, w2d, K, 2048, generator=gen())
+    fused = pose_distribution(x3d, x2d, w2d, K, 2048, generator=gen(), depth_prior=prior)
+    post = sample_posterior(x3d, x2d, w2d, K, 2048, generator=gen(), depth_prior=prior)
+
+    # the measured RoI: the mode moves onto the measured depth (the image is far less sure of it), and
+    # the Laplace covariance is the image's conditioned on t_z (independent formula: information form)
+    d, m = fused[0], mono[0]
+    c22, z_rgb = mode.cov_internal[0, 2, 2].item(), mode.y[0, 2].item()
+    z_kalman = z_rgb + c22 / (c22 + sigma**2) * (z_true[0].item() - z_rgb)
+    assert d.mode[2, 3] == pytest.approx(z_kalman, abs=1e-9)
+    assert abs(d.mode[2, 3] - z_true[0].item()) < 0.3 * abs(m.mode[2, 3] - z_true[0].item())
+    assert np.linalg.norm(d.mode[:3, 3] - y_true[0, :3].numpy()) < np.linalg.norm(m.mode[:3, 3]
+                                                                                - y_true[0, :3].numpy())
+    info = torch.linalg.inv(mode.cov_internal[0].double())
+    info[2, 2] += 1 / sigma**2
+    np.testing.assert_allclose(post.cov_internal[0].numpy(), torch.linalg.inv(info).numpy(), rtol=1e-6,
+                               atol=1e-14)
+
+    def z_stats(dist):
+        w, z = dist.weights, dist.samples[:, 2, 3]
+        mean = float(np.sum(w * z))
+        return mean, float(np.sqrt(np.sum(w * (z - mean) ** 2)))
+
+    z_mean, z_sd = z_stats(d)
+    _, mono_sd = z_stats(m)
+    assert mono_sd > 5 * sigma  # the image alone: several times the measurement's spread
+    assert abs(z_mean - z_true[0].item()) < 3 * sigma and 0.5 * sigma < z_sd < 1.2 * sigma
+    # the densities are those of the conditioned posterior: −(f + prior) − log Ẑ + log 2 at the samples
+    xs = [a[:1] for a in (x3d, x2d, w2d, K)]
+    again = log_density_at(torch.tensor(d.samples)[:, None], *xs, post.log_normalizer[:1])[:, 0].numpy()
+    prior_cost = 0.5 * ((d.samples[:, 2, 3] - z_true[0].item()) / sigma) ** 2
+    # (the cost is evaluated in float32 in sampling: ~1e-4 of rounding)
+    np.testing.assert_allclose(again - prior_cost, d.log_density, rtol=1e-5, atol=1e-3)
+    # sigma = inf: no measurement for that RoI, exactly the image-only distribution
+    np.testing.assert_array_equal(fused[1].samples, mono[1].samples)
+    np.testing.assert_array_equal(fused[1].log_density, mono[1].log_density)
+
+
+def test_a_depth_prior_of_the_wrong_shape_is_refused():
+    x3d, x2d, w2d, K, _ = make_problem(2, 16, seed=1)
+    with pytest.raises(InputError, match="depth_prior.sigma: expected \\(2,\\)"):
+        DepthPrior(torch.zeros(2), torch.ones(3))
+    with pytest.raises(InputError, match="depth_prior: expected finite depths"):
+        DepthPrior(torch.zeros(2), torch.tensor([1.0, 0.0]))
+    with pytest.raises(InputError, match="depth_prior: expected one depth per RoI \\(2\\), got 1"):
+        pose_distribution(x3d, x2d, w2d, K, 16, depth_prior=DepthPrior(torch.ones(1), torch.ones(1)))

@@ -6,20 +6,32 @@ grid, weight pixels by a = ‖X̂‖ · mask_prob · [D_r > 0] · [D_s > 0], tak
 pixels with a > 0.8 · max a, and move t along the ray of the a-weighted mean pixel: t ← t + ρ · Δz with
 ρ = K'⁻¹(ū, v̄, 1), ρ_z = 1. The rotation is unchanged.
 
-Neither reference applies it to samples; here the same Δt moves every sample, which translates the
-distribution: log-densities and the right-perturbation covariance are unchanged.
+It also says how well it measured: σ = 1.4826 · MAD(D_s − D_r) over the selected pixels of the last
+iteration (floored by ``sigma_min``) — sensor noise where the predicted rotation is right, the surface
+mismatch where it is not. The estimator turns (t + Δt, σ) into a ``DepthPrior`` of the pose
+distribution (``eprogdr.pnp.distribution``), so its samples are conditioned on the depth image rather
+than moved with the mode: neither reference carries the refinement onto samples, and moving them
+rigidly keeps the monocular spread of metres along the ray.
 """
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from eprogdr.data.crop import CropBox, crop_image, crop_intrinsics
-from eprogdr.distribution import PoseDistribution
 from eprogdr.render import render_depth
+
+
+@dataclass(frozen=True)
+class DepthRefinement:
+    """dt (3,) metres to add to the pose's translation; sigma: metres, the measurement's standard
+    deviation along the optical axis (``inf`` when the depth image gave no overlap)."""
+
+    dt: np.ndarray
+    sigma: float
 
 
 def depth_refine_translation(
@@ -34,8 +46,9 @@ def depth_refine_translation(
     res: int,
     iterations: int = 2,
     threshold: float = 0.8,
-) -> np.ndarray:
-    """Δt (3,) metres to add to T_cam_obj's translation (zeros when the depth gives no overlap).
+    sigma_min: float = 0.005,
+) -> DepthRefinement:
+    """The refinement of T_cam_obj's translation (Δt zero and σ inf when the depth gives no overlap).
 
     depth (H, W) metres (0 = none); xyz_m (3, R, R) predicted object coordinates; mask_prob (R, R).
     """
@@ -44,6 +57,7 @@ def depth_refine_translation(
     base = np.linalg.norm(xyz_m, axis=0) * mask_prob
     T = np.array(T_cam_obj, dtype=np.float64)
     total = np.zeros(3)
+    sigma = np.inf
     for _ in range(iterations):
         D_r = render_depth(mesh, T, K_crop, res, res)
         a = base * (D_r > 0) * (D_s > 0)
@@ -51,19 +65,12 @@ def depth_refine_translation(
             break
         a = a / a.sum()
         sel = a > threshold * a.max()
-        dz = float(np.median((D_s - D_r)[sel]))
+        residual = (D_s - D_r)[sel]
+        dz = float(np.median(residual))
+        sigma = max(sigma_min, 1.4826 * float(np.median(np.abs(residual - dz))))
         vs, us = np.mgrid[0:res, 0:res]
         ray = np.linalg.solve(K_crop, np.array([(a * us).sum(), (a * vs).sum(), 1.0]))
         step = ray / ray[2] * dz
         T[:3, 3] += step
         total += step
-    return total
-
-
-def translate_distribution(dist: PoseDistribution, dt: np.ndarray) -> PoseDistribution:
-    """The distribution moved by dt (3,) metres in the camera frame (mode and every sample)."""
-    mode = dist.mode.copy()
-    mode[:3, 3] += dt
-    samples = dist.samples.copy()
-    samples[:, :3, 3] += dt.astype(samples.dtype)
-    return dataclasses.replace(dist, mode=mode, samples=samples)
+    return DepthRefinement(total, sigma)

@@ -7,7 +7,9 @@ Per image, batched over its detections (EPRO-GDR inference):
    with the Patch-PnP pose;
 3. Gauss-Newton / LM to the mode on all points, AMIS samples with densities (``pose_distribution``),
    with the √(N_test / N_train) weight correction of the checkpoint's training resolution;
-4. with a depth image: GDRNPP's depth refinement of the mode's translation, applied to every sample.
+4. with a depth image, before sampling: GDRNPP's depth refinement of the mode's translation, whose
+   depth becomes a ``DepthPrior`` (± the refinement's residual spread): the mode and the samples are
+   those of the posterior given the image *and* the depth.
 
 It implements the ``DistributionSource`` interface (``distributions_for_image``), so ``sceneopt`` takes
 it in place of the simulator. Device-agnostic: the network and the PnP run on ``device``.
@@ -31,9 +33,9 @@ from eprogdr.data.crop import check_box_in_image, inference_crop
 from eprogdr.data.roi_dataset import crop_inputs
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
-from eprogdr.estimator.depth_refine import depth_refine_translation, translate_distribution
+from eprogdr.estimator.depth_refine import depth_refine_translation
 from eprogdr.net.model import EProGDR, NetworkOutput
-from eprogdr.pnp.distribution import DistributionOptions, pose_distribution
+from eprogdr.pnp.distribution import DepthPrior, DistributionOptions, pose_distribution, posterior_mode
 from eprogdr.pnp.solve import solve_pnp
 from eprogdr.train.checkpoint import load_checkpoint
 from eprogdr.train.config import config_from_mapping
@@ -50,6 +52,8 @@ class EstimatorOptions:
     num_samples: AMIS samples per detection. mask_threshold: visible-mask probability of the points used
     for the initial pose. use_patch_pnp: offer the Patch-PnP pose as an initial candidate.
     depth_refine_iterations / depth_refine_threshold: GDRNPP's depth refinement (with a depth image).
+    depth_sigma_min: metres, the least standard deviation of a refined depth (sensor noise and the
+    depth of the surface the mesh and the sensor disagree on).
     max_batch: RoIs per network forward. seed: AMIS generator seed (results are reproducible).
     on_invalid: a detection whose correspondences give no valid pose (e.g. every point behind the camera)
     gets ``None`` in its place (``"none"``) or raises an ``InputError`` naming it (``"raise"``).
@@ -60,6 +64,7 @@ class EstimatorOptions:
     use_patch_pnp: bool = True
     depth_refine_iterations: int = 2
     depth_refine_threshold: float = 0.8
+    depth_sigma_min: float = 0.005
     max_batch: int = 64
     seed: int = 0
     on_invalid: Literal["none", "raise"] = "none"
@@ -75,6 +80,8 @@ class EstimatorOptions:
             raise InputError(
                 f"expected a number in [0, 1), got {self.mask_threshold!r}", field="mask_threshold"
             )
+        if not self.depth_sigma_min > 0:
+            raise InputError(f"expected a number > 0, got {self.depth_sigma_min!r}", field="depth_sigma_min")
         if self.on_invalid not in ("none", "raise"):
             raise InputError(f"expected 'none' or 'raise', got {self.on_invalid!r}", field="on_invalid")
 
@@ -280,6 +287,9 @@ class Estimator:
         init = solve_pnp(out.x3d, out.x2d, w_init, batch["K"], candidates=net_cands).T_cam_obj
         cands = init[None] if net_cands is None else torch.cat([init[None], net_cands])
         gen = torch.Generator(device=self.device).manual_seed(o.seed)
+        prior = None
+        if depth is not None:
+            prior = self._depth_prior(out, batch, cands, depth, K, crops, mask, detections)
         dists = pose_distribution(
             out.x3d,
             out.x2d,
@@ -293,6 +303,7 @@ class Estimator:
             generator=gen,
             options=DistributionOptions(on_invalid="none"),
             candidates=cands,
+            depth_prior=prior,
         )
         result: list[PoseDistribution | None] = []
         for i, dist in enumerate(dists):
@@ -300,27 +311,36 @@ class Estimator:
                 raise InputError(
                     f"detection {offset + i}: no valid pose from its correspondences", field="detections"
                 )
-            if dist is not None and depth is not None:
-                dist = self._refine(dist, depth, K, crops[i], out, mask, i, detections[i].obj_id)
             result.append(dist)
         return result
 
-    def _refine(self, dist, depth, K, crop, out: NetworkOutput, mask, i, obj_id) -> PoseDistribution:
-        R = self.model.config.output_res
-        xyz = out.x3d[i].T.reshape(3, R, R).cpu().numpy()
-        dt = depth_refine_translation(
-            dist.mode,
-            self.models[obj_id].mesh,
-            depth,
-            K,
-            crop,
-            xyz,
-            mask[i].reshape(R, R).cpu().numpy(),
-            res=R,
-            iterations=self.options.depth_refine_iterations,
-            threshold=self.options.depth_refine_threshold,
+    def _depth_prior(self, out: NetworkOutput, batch, cands, depth, K, crops, mask, detections) -> DepthPrior:
+        """The mode that ``pose_distribution`` will find, refined against the depth image per RoI."""
+        o, R = self.options, self.model.config.output_res
+        sol = posterior_mode(
+            out.x3d, out.x2d, out.w2d, batch["K"], n_train_points=self.n_train_points, candidates=cands
         )
-        return translate_distribution(dist, dt)
+        modes = sol.T_cam_obj.double().cpu().numpy()
+        t, sigma = modes[:, :3, 3].copy(), np.full(len(detections), np.inf)
+        for i, det in enumerate(detections):
+            if not bool(sol.valid[i]):
+                continue
+            ref = depth_refine_translation(
+                modes[i],
+                self.models[det.obj_id].mesh,
+                depth,
+                K,
+                crops[i],
+                out.x3d[i].T.reshape(3, R, R).cpu().numpy(),
+                mask[i].reshape(R, R).cpu().numpy(),
+                res=R,
+                iterations=o.depth_refine_iterations,
+                threshold=o.depth_refine_threshold,
+                sigma_min=o.depth_sigma_min,
+            )
+            t[i] += ref.dt
+            sigma[i] = ref.sigma
+        return DepthPrior(torch.from_numpy(t[:, 2]), torch.from_numpy(sigma))
 
     # ------------------------------------------------------------------------------ DistributionSource
 

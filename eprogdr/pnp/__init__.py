@@ -12,12 +12,14 @@ from eprogdr.pnp.cost import huber_delta as huber_delta
 from eprogdr.pnp.cost import linearize as linearize
 from eprogdr.pnp.cost import residuals_and_jacobian as residuals_and_jacobian
 from eprogdr.pnp.covariance import internal_to_gtsam_covariance as internal_to_gtsam_covariance
+from eprogdr.pnp.distribution import DepthPrior as DepthPrior
 from eprogdr.pnp.distribution import DistributionOptions as DistributionOptions
 from eprogdr.pnp.distribution import PosteriorSamples as PosteriorSamples
 from eprogdr.pnp.distribution import hdr_level as hdr_level
 from eprogdr.pnp.distribution import hdr_levels as hdr_levels
 from eprogdr.pnp.distribution import log_density_at as log_density_at
 from eprogdr.pnp.distribution import pose_distribution as pose_distribution
+from eprogdr.pnp.distribution import posterior_mode as posterior_mode
 from eprogdr.pnp.distribution import sample_posterior as sample_posterior
 from eprogdr.pnp.kl_loss import MonteCarloPoseLoss as MonteCarloPoseLoss
 from eprogdr.pnp.kl_loss import derivative_regularizer as derivative_regularizer

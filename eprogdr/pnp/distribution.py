@@ -28,6 +28,14 @@ the true pose is inside it iff ``level = P_{Y~p}(p(Y) ≥ p(y_true)) ≤ α``. :
 the level with the weighted samples and their ``log_density``; :func:`hdr_levels` first evaluates the
 density at the true poses from the correspondences.
 
+Depth (``DepthPrior``): a measured depth z ± σ of each RoI's object (e.g. GDRNPP's depth refinement of
+the mode against a depth image) multiplies the posterior by the Gaussian factor N(t_z; z, σ²), so the
+samples are those of p(T | image, depth): the cost becomes f(y) + (t_z − z)² / (2σ²). The
+correspondences alone leave depth the least constrained direction (a small, far object), so without it
+the samples spread over metres along the ray. The mode and covariance become the Laplace approximation
+of the conditioned posterior (a Kalman update of the image's: ``DepthPrior.start``), AMIS samples the
+conditioned target from there, and ``log_density`` is normalised over it.
+
 Degenerate input: call-level problems (shapes, NaN, negative weights, bad K) raise ``InputError`` from
 ``solve_pnp``; RoIs that ``solve_pnp`` flags, or whose samples have no finite weight, raise ``InputError``
 naming the RoI and the reason (``on_invalid="raise"``, the default) or give ``None`` at that position
@@ -51,8 +59,9 @@ from eprogdr.errors import InputError
 from eprogdr.pnp.amis import AMISOptions, amis
 from eprogdr.pnp.camera import Bounds
 from eprogdr.pnp.cost import evaluate_cost, huber_delta
-from eprogdr.pnp.pose_vector import matrix_to_yvec, yvec_to_matrix
-from eprogdr.pnp.solve import SolverOptions, solve_pnp
+from eprogdr.pnp.covariance import internal_to_gtsam_covariance
+from eprogdr.pnp.pose_vector import apply_increment, matrix_to_yvec, yvec_to_matrix
+from eprogdr.pnp.solve import PnPSolution, SolverOptions, solve_pnp
 from eprogdr.pnp.validation import check_inputs
 
 LOG_2 = math.log(2.0)
@@ -74,6 +83,42 @@ class DistributionOptions:
     solver: SolverOptions = SolverOptions()
     amis: AMISOptions = AMISOptions()
     on_invalid: Literal["raise", "none"] = "raise"
+
+
+@dataclass(frozen=True, eq=False)
+class DepthPrior:
+    """A depth measurement per RoI (module docstring): z (B,) metres, the object's measured t_z; sigma
+    (B,) metres, its standard deviation (``inf``: no measurement for that RoI, z is then ignored)."""
+
+    z: torch.Tensor
+    sigma: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.z.ndim != 1:
+            raise InputError(f"expected (B,), got {tuple(self.z.shape)}", field="depth_prior.z")
+        if self.sigma.shape != self.z.shape:
+            raise InputError(f"expected ({self.z.shape[0]},), got {tuple(self.sigma.shape)}",
+                             field="depth_prior.sigma")
+        if not bool(torch.isfinite(self.z).all()) or not bool((self.sigma > 0).all()):
+            raise InputError("expected finite depths and standard deviations > 0 (inf: none)",
+                             field="depth_prior")
+
+    def start(self, y: torch.Tensor, cov_internal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(y (B, 7), cov (B, 6, 6)): the Laplace approximation of the image's posterior at its mode y,
+        cov_internal over [δt, δθ], conditioned on the measurement — a Kalman update (δt is additive, so
+        t_z is the increment's third coordinate): where the image is sure of its depth the mode stays,
+        where it is not the mode moves onto z, with the rotation and lateral position it correlates."""
+        z, var = self.z.to(y), self.sigma.to(y).square()
+        c = cov_internal[:, :, 2]  # Σ e_z
+        gain = c / (cov_internal[:, 2, 2] + var)[:, None]  # zero where sigma = inf
+        y = apply_increment(y, gain * (z - y[:, 2])[:, None])
+        cov = cov_internal - gain[:, :, None] * c[:, None, :]
+        return y, 0.5 * (cov + cov.transpose(-1, -2))
+
+    def cost(self, y: torch.Tensor) -> torch.Tensor:
+        """(t_z − z)² / (2σ²) of poses y (..., B, 7), in y's dtype (0 where not measured)."""
+        z, sigma = self.z.to(y), self.sigma.to(y)
+        return 0.5 * ((y[..., 2] - z) / sigma).square()
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,6 +204,37 @@ def _check_sample_memory(num_samples, b: int, amis_opts: AMISOptions, device: to
     return k
 
 
+def posterior_mode(
+    x3d: torch.Tensor,
+    x2d: torch.Tensor,
+    w2d: torch.Tensor,
+    K: torch.Tensor,
+    *,
+    n_train_points: int | None = None,
+    options: DistributionOptions = DistributionOptions(),
+    bounds: Bounds | None = None,
+    candidates: torch.Tensor | None = None,
+) -> PnPSolution:
+    """The mode that :func:`sample_posterior` starts from, on its own (e.g. to measure its depth first).
+
+    Arguments as :func:`sample_posterior`; degenerate RoIs are flagged, not raised.
+    """
+    x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
+    return solve_pnp(x3d, x2d, w2d, K, options=dataclasses.replace(options.solver, on_degenerate="flag"),
+                     bounds=bounds, candidates=candidates)
+
+
+def _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points):
+    check_inputs(x3d, x2d, w2d, K)
+    # Half-precision inputs (a mixed-precision network) are solved and sampled in float32 at least:
+    # a float16 covariance or mode is too coarse to stay positive definite.
+    work = torch.promote_types(x3d.dtype, torch.float32)
+    x3d, x2d, w2d, K = (a.to(work) for a in (x3d, x2d, w2d, K))
+    if bounds is not None:
+        bounds = (bounds[0].to(work), bounds[1].to(work))
+    return x3d, x2d, corrected_weights(w2d, n_train_points), K, bounds
+
+
 def sample_posterior(
     x3d: torch.Tensor,
     x2d: torch.Tensor,
@@ -171,25 +247,24 @@ def sample_posterior(
     options: DistributionOptions = DistributionOptions(),
     bounds: Bounds | None = None,
     candidates: torch.Tensor | None = None,
+    depth_prior: DepthPrior | None = None,
 ) -> PosteriorSamples:
     """Mode, Laplace covariance and AMIS samples with densities for B RoIs at once (no gradient).
 
     x3d (B, N, 3) metres, object frame; x2d (B, N, 2) pixels; w2d (B, N, 2) >= 0; K (B, 3, 3).
     candidates: extra initial poses for the mode search (``solve_pnp``), (B, 4, 4) or (C, B, 4, 4).
+    depth_prior: a measured depth per RoI (module docstring), or None.
     Invalid RoIs are flagged in ``valid``/``reasons``; their numbers are finite but meaningless.
     """
     check_inputs(x3d, x2d, w2d, K)
     num_samples = _check_sample_memory(num_samples, x3d.shape[0], options.amis, x3d.device)
-    # Half-precision inputs (a mixed-precision network) are solved and sampled in float32 at least:
-    # a float16 covariance or mode is too coarse to stay positive definite.
-    work = torch.promote_types(x3d.dtype, torch.float32)
-    x3d, x2d, w2d, K = (a.to(work) for a in (x3d, x2d, w2d, K))
-    if bounds is not None:
-        bounds = (bounds[0].to(work), bounds[1].to(work))
-    w2d = corrected_weights(w2d, n_train_points)
+    if depth_prior is not None and depth_prior.z.shape[0] != x3d.shape[0]:
+        raise InputError(f"expected one depth per RoI ({x3d.shape[0]}), got {depth_prior.z.shape[0]}",
+                         field="depth_prior")
+    sol = posterior_mode(x3d, x2d, w2d, K, n_train_points=n_train_points, options=options, bounds=bounds,
+                         candidates=candidates)
+    x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
     amis_opts = dataclasses.replace(options.amis, num_samples=int(num_samples))
-    sol = solve_pnp(x3d, x2d, w2d, K, options=dataclasses.replace(options.solver, on_degenerate="flag"),
-                    bounds=bounds, candidates=candidates)
     dt = options.solver.compute_dtype or x3d.dtype
     lm = options.solver.lm
     with torch.no_grad():
@@ -198,9 +273,16 @@ def sample_posterior(
         delta = huber_delta(w2d_c, x2d_c, lm.relative_delta)
 
         def cost_fn(y: torch.Tensor) -> torch.Tensor:
-            return evaluate_cost(y, x3d_c, x2d_c, w2d_c, K_c, delta=delta, bounds=bounds_c, z_min=lm.z_min)
+            f = evaluate_cost(y, x3d_c, x2d_c, w2d_c, K_c, delta=delta, bounds=bounds_c, z_min=lm.z_min)
+            return f if depth_prior is None else f + depth_prior.cost(y)
 
-        res = amis(cost_fn, sol.y, sol.cov_internal, amis_opts, generator, cost_dtype=dt)
+        y_start, cov_start = sol.y.detach(), sol.cov_internal.detach()
+        covariance, cost_mode = sol.covariance, sol.cost
+        if depth_prior is not None:
+            y_start, cov_start = depth_prior.start(y_start.double(), cov_start.double())
+            covariance = internal_to_gtsam_covariance(cov_start, y_start)
+            cost_mode = cost_fn(y_start.to(dt)[None])[0]
+        res = amis(cost_fn, y_start, cov_start, amis_opts, generator, cost_dtype=dt)
         cost = res.cost.double()
         log_v = -cost - res.log_q_mix
         finite = torch.isfinite(log_v)
@@ -211,7 +293,7 @@ def sample_posterior(
         log_weights = torch.log_softmax(log_v_safe, 0)
         log_weights = torch.where(finite, log_weights, torch.full_like(log_weights, -math.inf))
         log_density = torch.where(finite, -cost - log_z + LOG_2, torch.full_like(cost, -math.inf))
-        y_mode = sol.y.double()
+        y_mode = y_start.double()
         y_mode = torch.cat([y_mode[:, :3], torch.nn.functional.normalize(y_mode[:, 3:], dim=-1)], -1)
     reasons = tuple(
         r or ("" if bool(has_weight[b]) else "AMIS produced no finite importance weight")
@@ -220,9 +302,9 @@ def sample_posterior(
     return PosteriorSamples(
         y_mode=y_mode,
         T_mode=yvec_to_matrix(y_mode),
-        covariance=sol.covariance.double(),
-        cov_internal=sol.cov_internal.double(),
-        cost_mode=sol.cost.double(),
+        covariance=covariance.double(),
+        cov_internal=cov_start.double(),
+        cost_mode=cost_mode.double(),
         samples=res.samples,
         cost=cost,
         log_weights=log_weights,
@@ -257,6 +339,7 @@ def pose_distribution(
     options: DistributionOptions | None = None,
     bounds: Bounds | None = None,
     candidates: torch.Tensor | None = None,
+    depth_prior: DepthPrior | None = None,
 ) -> list[PoseDistribution | None]:
     """One :class:`PoseDistribution` of ``T_cam_obj`` per RoI.
 
@@ -272,6 +355,7 @@ def pose_distribution(
         bounds: ``(lb, ub)`` (B, 2) each, projection clamp (None at test time, as EPro-PnP).
         candidates: extra initial ``T_cam_obj`` (B, 4, 4) or (C, B, 4, 4) competing on cost with EPnP
             (e.g. a pose from filtered correspondences, or a network's direct pose).
+        depth_prior: a measured depth per RoI (:class:`DepthPrior`, module docstring), or None.
 
     Returns:
         B distributions; ``None`` for an invalid RoI only with ``options.on_invalid == "none"``.
@@ -292,7 +376,8 @@ def pose_distribution(
     else:
         box = _per_roi("bboxes", bboxes, b, 0.0, (4,))
     post = sample_posterior(x3d, x2d, w2d, K, num_samples, n_train_points=n_train_points,
-                            generator=generator, options=options, bounds=bounds, candidates=candidates)
+                            generator=generator, options=options, bounds=bounds, candidates=candidates,
+                            depth_prior=depth_prior)
     bad = [f"RoI {i}: {r}" for i, r in enumerate(post.reasons) if r]
     if bad and options.on_invalid == "raise":
         raise InputError("degenerate PnP problem: " + "; ".join(bad), field="x3d/x2d/w2d")
