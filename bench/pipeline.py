@@ -3,7 +3,7 @@ time per scene by stage.
 
     .venv/bin/python bench/pipeline.py [--dataset /work/data/heldout] [--boxes gt,detector]
         [--estimator demo] [--detector demo] [--scenes 0,1,...] [--samples N] [--no-depth]
-        [--method max-sum] [--json OUT.json]
+        [--method max-sum] [--min-views 2] [--json OUT.json]
 
 The held-out split was made by ``eprogdr synth /work/data/heldout --split test --scenes 6 --views 5
 --seed 9001`` (640x480, all six built-in objects; a seed neither the training data (100) nor the demo
@@ -12,7 +12,7 @@ The held-out split was made by ``eprogdr synth /work/data/heldout --split test -
 stages of ``sceneopt run`` are timed: detect, estimate (one batched ``Estimator.predict`` per image,
 depth refinement where there is depth, unless ``--no-depth``), optimize with known and with unknown
 cameras (``sceneopt.optimize``: association or RANSAC, max-sum mixture factors, re-association,
-support policy ``min_views=2``). Scores (``eprogdr.metrics``, BOP19 AR pooled over every target of the
+support policy ``--min-views``, 2 as ``sceneopt run``). Scores (``eprogdr.metrics``, BOP19 AR pooled over every target of the
 scenes run): single-view (each distribution's mode in its own image) and the fused scene reprojected
 into every view. Detector recall: ``eprogdr.detector.detection_recall`` at IoU 0.5 (visible boxes,
 ``visib_fract >= 0.1``). One table, then the targets: multi-view AR >= single-view AR + 0.10 (known
@@ -78,7 +78,7 @@ def run_source(source, ds, split, scene_ids, est, det, models, args) -> dict:
     fused: dict[str, list[PoseEstimate]] = {c: [] for c in CAMERAS}
     seconds = {"detect": [], "estimate": [], **{f"optimize {c}": [] for c in CAMERAS}}
     all_dets = []
-    options = PipelineOptions(support=SupportPolicy(min_views=2))
+    options = PipelineOptions(support=SupportPolicy(min_views=args.min_views))
     for sid in scene_ids:
         images = load_image_set(ds.root / split / f"{sid:06d}")
         t0 = time.perf_counter()
@@ -138,6 +138,7 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=None)
     p.add_argument("--no-depth", action="store_true")
     p.add_argument("--method", default="max-sum")
+    p.add_argument("--min-views", type=int, default=2, help="support policy (sceneopt run's --min-views)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
 
@@ -149,7 +150,7 @@ def main() -> None:
     det = load_detector(args.detector, models) if "detector" in sources else None
     print(
         f"{args.dataset} ({args.split}): scenes {scene_ids}; estimator {args.estimator}, "
-        f"depth {'off' if args.no_depth else 'on'}, {args.method}",
+        f"depth {'off' if args.no_depth else 'on'}, {args.method}, --min-views {args.min_views}",
         flush=True,
     )
     rows = [run_source(s, ds, args.split, scene_ids, est, det, models, args) for s in sources]

@@ -91,7 +91,7 @@ def test_bfloat16_channels_last_training_runs(tiny_train_dataset, tmp_path):
         for v in load_checkpoint(tmp_path / "bf16" / "last.pt")["model"].values()
         if v.is_floating_point()
     )
-    with pytest.raises(InputError, match="precision: expected 'float32' or 'bfloat16'"):
+    with pytest.raises(InputError, match=r"precision: expected one of \['float32', 'bfloat16'\]"):
         dataclasses.replace(cfg, precision="half")
 
 
