@@ -12,8 +12,15 @@ from pathlib import Path
 from typing import Any
 
 from eprogdr.errors import InputError
-from eprogdr.text_files import load_mapping
-from eprogdr.train.config import OptimConfig, Precision, _build, check_precision, config_to_dict
+from eprogdr.train.config import (
+    OptimConfig,
+    Precision,
+    build_config,
+    check_loss_weights,
+    check_precision,
+    config_to_dict,
+    read_config,
+)
 
 
 def _positive_int(obj: Any, *names: str) -> None:
@@ -97,10 +104,7 @@ class DetectorLossWeights:
     offset: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("heatmap", "size", "offset"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
-                raise InputError(f"expected a number >= 0, got {v!r}", field=name)
+        check_loss_weights(self)
 
 
 @dataclass(frozen=True)
@@ -166,15 +170,13 @@ class DetectorTrainConfig:
 
 
 def detector_config_from_mapping(data: dict[str, Any], path: Path | None = None) -> DetectorTrainConfig:
-    return _build(DetectorTrainConfig, data, "", path)
+    return build_config(DetectorTrainConfig, data, path)
 
 
 def load_detector_config(path: str | Path) -> DetectorTrainConfig:
     """A :class:`DetectorTrainConfig` from a YAML or JSON file (defaults for what it leaves out)."""
-    path = Path(path)
-    return detector_config_from_mapping(load_mapping(path, "detector training config"), path)
+    return read_config(DetectorTrainConfig, path, "detector training config")
 
 
-def detector_config_to_dict(config: DetectorTrainConfig) -> dict[str, Any]:
-    """Plain YAML/JSON-able mapping that :func:`detector_config_from_mapping` reads back."""
-    return config_to_dict(config)
+detector_config_to_dict = config_to_dict
+"""Plain YAML/JSON-able mapping that :func:`detector_config_from_mapping` reads back."""

@@ -3,7 +3,8 @@
 A file holds any subset of ``network``, ``data``, ``phase1``, ``phase2`` and the top-level fields of
 :class:`TrainConfig`; unknown keys are refused with their path in the file (``phase2.optim.lr``).
 Defaults are the published ones (GDRNPP for phase 1, EPRO-GDR for phase 2); the demo's CPU settings
-live in ``configs/demo.yaml``.
+live in ``configs/demo.yaml``. The generic readers and writer (:func:`build_config`,
+:func:`read_config`, :func:`config_to_dict`) serve any such dataclass (the detector's too).
 """
 
 from __future__ import annotations
@@ -13,13 +14,14 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from eprogdr.data.config import RoiDataConfig
 from eprogdr.errors import InputError
 from eprogdr.net.config import NetworkConfig
 from eprogdr.text_files import load_mapping
 
+C = TypeVar("C")
 Phase = Literal[1, 2]
 Precision = Literal["float32", "bfloat16"]
 """The network forward's precision in training: ``bfloat16`` autocasts it (weights, losses, optimizer and
@@ -29,6 +31,14 @@ the pose decoding stay float32); fast on CPUs with AMX or AVX512-BF16 and on rec
 def check_precision(value: Any, field: str = "precision") -> None:
     if value not in typing.get_args(Precision):
         raise InputError(f"expected one of {list(typing.get_args(Precision))}, got {value!r}", field=field)
+
+
+def check_loss_weights(weights: Any) -> None:
+    """Every field of the dataclass ``weights`` is a number >= 0; InputError naming the field otherwise."""
+    for f in dataclasses.fields(weights):
+        v = getattr(weights, f.name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+            raise InputError(f"expected a number >= 0, got {v!r}", field=f.name)
 
 
 @dataclass(frozen=True)
@@ -47,10 +57,7 @@ class LossWeights:
     translation: float = 0.0
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
-                raise InputError(f"expected a number >= 0, got {v!r}", field=f.name)
+        check_loss_weights(self)
 
 
 PHASE1_LOSSES = LossWeights()
@@ -131,9 +138,16 @@ class TrainConfig:
         return self.phase1 if phase == 1 else self.phase2
 
 
-def _build(cls: type, data: Any, where: str, path: Path | None):
-    """A dataclass ``cls`` from a mapping, recursively, over the defaults of ``cls()``."""
-    return _update(cls(), data, where, path)
+def build_config(cls: type[C], data: Any, path: Path | None = None) -> C:
+    """A config dataclass ``cls`` from a mapping, recursively, over the defaults of ``cls()``; InputError
+    with the key's path (``phase2.optim.lr``) and ``path`` (the file it came from) for a bad value."""
+    return _update(cls(), data, "", path)
+
+
+def read_config(cls: type[C], path: str | Path, what: str) -> C:
+    """A config dataclass ``cls`` from a YAML or JSON file (``what`` names it in errors)."""
+    path = Path(path)
+    return build_config(cls, load_mapping(path, what), path)
 
 
 def _update(base: Any, data: Any, where: str, path: Path | None):
@@ -194,17 +208,17 @@ def _convert(hint: Any, value: Any, where: str, path: Path | None):
 
 
 def config_from_mapping(data: dict[str, Any], path: Path | None = None) -> TrainConfig:
-    return _build(TrainConfig, data, "", path)
+    return build_config(TrainConfig, data, path)
 
 
 def load_config(path: str | Path) -> TrainConfig:
     """A :class:`TrainConfig` from a YAML or JSON file (defaults for what it leaves out)."""
-    path = Path(path)
-    return config_from_mapping(load_mapping(path, "training config"), path)
+    return read_config(TrainConfig, path, "training config")
 
 
-def config_to_dict(config: TrainConfig) -> dict[str, Any]:
-    """Plain JSON/YAML-able mapping (tuples as lists) that :func:`config_from_mapping` reads back."""
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """Plain JSON/YAML-able mapping (tuples as lists) of a config dataclass, that :func:`build_config`
+    reads back."""
 
     def plain(v):
         if isinstance(v, tuple):
