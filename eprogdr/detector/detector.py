@@ -11,7 +11,6 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import cv2
@@ -23,7 +22,7 @@ from eprogdr.detector.config import DetectorNetConfig, detector_config_from_mapp
 from eprogdr.detector.model import CenterNet
 from eprogdr.detector.targets import decode, letterbox
 from eprogdr.errors import InputError
-from eprogdr.train.checkpoint import load_checkpoint, save_checkpoint
+from eprogdr.train.checkpoint import checkpoint_path, load_checkpoint, load_weights, save_inference_copy
 
 DEMO = "demo"
 """Name of the shipped detector of the built-in demo objects (``eprogdr/checkpoints/demo_detector.pt``)."""
@@ -65,9 +64,7 @@ class DetectorOptions:
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
     """A checkpoint path, or the packaged file of a shipped name (``"demo"``)."""
-    if isinstance(path_or_name, str) and path_or_name in _PACKAGED:
-        return Path(str(resources.files("eprogdr.checkpoints") / _PACKAGED[path_or_name]))
-    return Path(path_or_name)
+    return checkpoint_path(path_or_name, _PACKAGED)
 
 
 def check_image(image: np.ndarray) -> np.ndarray:
@@ -146,12 +143,7 @@ class Detector:
         # an inference copy: nothing to download, whatever the training config said
         net_config = DetectorNetConfig(**{**vars(config.network), "pretrained": False})
         model = CenterNet(net_config, len(obj_ids))
-        try:
-            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
-        except RuntimeError as e:
-            raise InputError(
-                f"weights do not fit the network of its config ({str(e).splitlines()[0]})", path=path
-            ) from None
+        load_weights(model, state, path)
         return cls(model, obj_ids, (config.data.input_width, config.data.input_height), options, device)
 
     def check_objects(self, obj_ids: Sequence[int], where: str | Path | None = None) -> None:
@@ -238,9 +230,8 @@ def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) ->
     ckpt = load_checkpoint(src)
     if ckpt.get("kind") != KIND:
         raise InputError(f"not a detector checkpoint (kind {ckpt.get('kind')!r})", path=src)
-    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model"].items()}
     keep = ("kind", "config", "obj_ids", "step", "best", "train_seconds", "train_images_per_s")
-    save_checkpoint(dst, {**{k: ckpt[k] for k in keep if k in ckpt}, "model": model})
+    save_inference_copy(ckpt, dst, keep, half=half)
 
 
 __all__ = ["DEMO", "Detector", "DetectorOptions", "check_image", "export_checkpoint", "resolve_checkpoint"]

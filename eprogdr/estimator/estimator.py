@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -35,7 +34,7 @@ from eprogdr.estimator.depth_refine import depth_refine_translation, translate_d
 from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.distribution import DistributionOptions, pose_distribution
 from eprogdr.pnp.solve import solve_pnp
-from eprogdr.train.checkpoint import load_checkpoint
+from eprogdr.train.checkpoint import checkpoint_path, load_checkpoint, load_weights, save_inference_copy
 from eprogdr.train.config import config_from_mapping
 
 DEMO = "demo"
@@ -81,9 +80,7 @@ class EstimatorOptions:
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
     """A checkpoint path, or the packaged file of a shipped name (``"demo"``)."""
-    if isinstance(path_or_name, str) and path_or_name in _PACKAGED:
-        return Path(str(resources.files("eprogdr.checkpoints") / _PACKAGED[path_or_name]))
-    return Path(path_or_name)
+    return checkpoint_path(path_or_name, _PACKAGED)
 
 
 def mask_probability(raw: torch.Tensor) -> torch.Tensor:
@@ -142,12 +139,7 @@ class Estimator:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         n = len(obj_ids)
         model = EProGDR(config.network, np.zeros((n, 3)), np.ones((n, 3)))
-        try:
-            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
-        except RuntimeError as e:
-            raise InputError(
-                f"weights do not fit the network of its config ({str(e).splitlines()[0]})", path=path
-            ) from None
+        load_weights(model, state, path)
         if models is None and path_or_name == DEMO:
             from eprogdr.synth.objects import demo_object
 
@@ -339,10 +331,7 @@ class Estimator:
 
 def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) -> None:
     """A weights-only inference checkpoint of a training checkpoint (no optimizer; float16 by default)."""
-    from eprogdr.train.checkpoint import save_checkpoint
-
     ckpt = load_checkpoint(src)
-    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model"].items()}
     keep = (
         "config",
         "phase",
@@ -353,7 +342,7 @@ def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) ->
         "train_images_per_s",
         "train_seconds",
     )
-    save_checkpoint(dst, {**{k: ckpt[k] for k in keep if k in ckpt}, "model": model})
+    save_inference_copy(ckpt, dst, keep, half=half)
 
 
 __all__ = ["DEMO", "Estimator", "EstimatorOptions", "export_checkpoint", "resolve_checkpoint"]

@@ -1,14 +1,18 @@
-"""Training checkpoints: atomic, resumable, and loadable with ``torch.load(weights_only=True)`` only.
+"""Checkpoint files: atomic, resumable, and loadable with ``torch.load(weights_only=True)`` only.
 
 A checkpoint is a plain mapping of tensors and Python scalars/containers — model, optimizer and
 scheduler state, step, RNG states, the resolved config and the object list — so the weights-only
-unpickler reads it; anything else in a file (a pickled object) is refused with a clear error.
+unpickler reads it; anything else in a file (a pickled object) is refused with a clear error. An
+inference copy (``export``) keeps the weights (float16 by default) and a few fields; the shipped ones
+are package data of ``eprogdr.checkpoints``, found by name.
 """
 
 from __future__ import annotations
 
 import pickle
 import re
+from collections.abc import Mapping, Sequence
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -50,3 +54,31 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
             f"checkpoint version {data.get('version')!r}, this library reads {VERSION}", path=path
         )
     return data
+
+
+def checkpoint_path(path_or_name: str | Path, packaged: Mapping[str, str]) -> Path:
+    """A checkpoint path, or the file in ``eprogdr/checkpoints/`` of a shipped name (a key of ``packaged``,
+    whose value is the file name)."""
+    if isinstance(path_or_name, str) and path_or_name in packaged:
+        return Path(str(resources.files("eprogdr.checkpoints") / packaged[path_or_name]))
+    return Path(path_or_name)
+
+
+def load_weights(
+    model: torch.nn.Module,
+    state: Mapping[str, torch.Tensor],
+    path: str | Path | None,
+    mismatch: str = "weights do not fit the network of its config",
+) -> None:
+    """``state`` into ``model``, float16 weights (an exported checkpoint) as float32; InputError naming
+    ``path`` with ``mismatch`` when the weights do not fit the network."""
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except RuntimeError as e:
+        raise InputError(f"{mismatch} ({str(e).splitlines()[0]})", path=path) from None
+
+
+def save_inference_copy(ckpt: Mapping[str, Any], dst: str | Path, keep: Sequence[str], *, half: bool) -> None:
+    """``dst``: the weights of ``ckpt`` (float16 when ``half``) and its fields ``keep`` that it has."""
+    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    save_checkpoint(dst, {**{k: ckpt[k] for k in keep if k in ckpt}, "model": model})
