@@ -1,6 +1,6 @@
 """``train-detector``: the CenterNet detector on a BOP training split, single- or multi-process (torchrun).
 
-The run folder follows ``eprogdr train`` (``eprogdr.train.trainer``), whose pieces it reuses: rank 0
+The run folder follows ``eprogdr train``, through the same ``eprogdr.train.run.TrainingRun``: rank 0
 writes ``config.yaml`` (resolved), ``metrics.jsonl`` and ``tb/`` (TensorBoard), ``last.pt`` (resumable:
 model, optimizer, scheduler, step, RNG and early-stopping state; atomic, weights-only), ``best.pt`` (best
 validation recall at IoU ``val_iou``) and ``summary.json``. The batch stream is the same global-batch
@@ -11,21 +11,14 @@ Validation runs the detector as at inference (``Detector``, default ``DetectorOp
 
 from __future__ import annotations
 
-import json
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import timm.optim
 import torch
-import yaml
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader
 
-from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop.dataset import BopDataset, load_rgb
 from eprogdr.detector.config import DetectorTrainConfig, detector_config_from_mapping, detector_config_to_dict
 from eprogdr.detector.dataset import DetectorDataset
@@ -34,11 +27,11 @@ from eprogdr.detector.losses import detector_loss
 from eprogdr.detector.model import CenterNet
 from eprogdr.detector.recall import detection_recall
 from eprogdr.errors import InputError
-from eprogdr.train.checkpoint import load_checkpoint, save_checkpoint
-from eprogdr.train.distributed import DistInfo, barrier, init_distributed, shutdown
-from eprogdr.train.sampler import GlobalBatchSampler
+from eprogdr.train.checkpoint import load_checkpoint, load_weights
+from eprogdr.train.distributed import DistInfo, init_distributed, shutdown
+from eprogdr.train.holdout import evenly_spaced, held_out_scenes
+from eprogdr.train.run import OnLog, TrainingRun, open_run_dir, optimizer_step, to_device
 from eprogdr.train.schedule import lr_factor
-from eprogdr.train.trainer import _check_run_dir, _Logs, _rng_state, _set_rng_state, _to
 
 VAL_BATCH = 8
 
@@ -67,7 +60,7 @@ def validate_detector(
     model.eval()
     sums: dict[str, float] = {}
     for start in range(0, len(val_set), VAL_BATCH):
-        batch = _to(
+        batch = to_device(
             torch.utils.data.default_collate(
                 [val_set[i] for i in range(start, min(start + VAL_BATCH, len(val_set)))]
             ),
@@ -111,7 +104,7 @@ def train_detector(
     *,
     init: str | Path | None = None,
     resume: bool = False,
-    on_log: Callable[[int, int, dict[str, float]], None] | None = None,
+    on_log: OnLog | None = None,
 ) -> DetectorTrainResult:
     """Train the detector; ``on_log(step, max_steps, values)`` is called on rank 0 at every log step.
 
@@ -125,14 +118,8 @@ def train_detector(
         shutdown(info)
 
 
-def _subset(items: list, n: int) -> list[int]:
-    keep = np.linspace(0, len(items) - 1, min(n, len(items))).round().astype(int)
-    return sorted(set(keep.tolist()))
-
-
 def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log, info: DistInfo):
-    _check_run_dir(run_dir, resume)
-    ckpt = load_checkpoint(run_dir / "last.pt") if resume else None
+    ckpt = open_run_dir(run_dir, resume)
     init_ckpt = load_checkpoint(init) if init is not None and ckpt is None else None
     if init_ckpt is not None and init_ckpt.get("kind") != KIND:
         raise InputError("--init: not a detector checkpoint", path=init)
@@ -161,35 +148,19 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
     missing = sorted(set(obj_ids) - set(known))
     if missing:
         raise InputError(f"objects {missing} have no model in {ds.models_dir}", field="object_ids")
-    scenes = ds.scene_ids(config.split)
-    if len(scenes) <= config.val_scenes:
-        raise InputError(
-            f"split {config.split!r} has {len(scenes)} scene(s); {config.val_scenes} are held out for "
-            "validation and at least one must remain",
-            path=ds.split_dir(config.split),
-        )
-    n_train = len(scenes) - config.val_scenes
+    train_scenes, val_scenes = held_out_scenes(ds, config.split, config.val_scenes)
     s = config.network.output_stride
     train_set = DetectorDataset(
-        ds, config.split, obj_ids, config.data, s, scene_ids=scenes[:n_train], train=True, seed=config.seed
+        ds, config.split, obj_ids, config.data, s, scene_ids=train_scenes, train=True, seed=config.seed
     )
-    val_full = DetectorDataset(
-        ds, config.split, obj_ids, config.data, s, scene_ids=scenes[n_train:], train=False
-    )
-    val_full.items = [val_full.items[i] for i in _subset(val_full.items, config.val_max_images)]
+    val_full = DetectorDataset(ds, config.split, obj_ids, config.data, s, scene_ids=val_scenes, train=False)
+    val_full.items = [val_full.items[i] for i in evenly_spaced(len(val_full.items), config.val_max_images)]
 
     device = info.device
     torch.manual_seed(config.seed + info.rank)
     model = CenterNet(config.network, len(obj_ids)).to(device)
     if init_ckpt is not None:
-        try:
-            model.load_state_dict(
-                {k: v.float() if v.is_floating_point() else v for k, v in init_ckpt["model"].items()}
-            )
-        except RuntimeError as e:
-            raise InputError(
-                f"--init: its weights do not fit this run's network ({str(e).splitlines()[0]})", path=init
-            ) from None
+        load_weights(model, init_ckpt["model"], init, "--init: its weights do not fit this run's network")
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -203,45 +174,25 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
         optimizer, lambda k: lr_factor(k, config.max_steps, config.optim)
     )
     gen = torch.Generator().manual_seed(config.seed * 7919 + info.rank)
-    step, best, bad_vals, seconds_before = 0, -1.0, 0, 0.0
+    run = TrainingRun(run_dir, info, config.max_steps, on_log, ckpt)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
-        step, best, bad_vals = int(ckpt["step"]), float(ckpt["best"]), int(ckpt["bad_validations"])
-        seconds_before = float(ckpt["train_seconds"])
-        _set_rng_state(ckpt["rng"][info.rank] if info.rank < len(ckpt["rng"]) else ckpt["rng"][0], gen)
+        run.restore_rng(ckpt, gen)
     ddp = DistributedDataParallel(model) if info.world_size > 1 else model
 
-    logs = None
-    if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        resolved = {
+    run.write_config(
+        detector_config_to_dict(config),
+        {
             "dataset": str(dataset_dir),
             "init": None if init is None else str(init),
             "obj_ids": list(obj_ids),
             "world_size": info.world_size,
-        }
-        atomic_write_text(
-            run_dir / "config.yaml",
-            yaml.safe_dump({**detector_config_to_dict(config), "resolved_for": resolved}, sort_keys=False),
-        )
-        logs = _Logs(run_dir)
-
-    compute_time, wait_time, n_imgs = 0.0, 0.0, 0
-
-    def images_per_s() -> float:
-        return n_imgs * info.world_size / max(compute_time + wait_time, 1e-9)
-
-    def wait_fraction() -> float:
-        return wait_time / max(wait_time + compute_time, 1e-9)
+        },
+    )
 
     def payload(finished: bool = False) -> dict[str, Any]:
-        states = [_rng_state(gen)]
-        if info.world_size > 1:
-            gathered: list[Any] = [None] * info.world_size
-            torch.distributed.all_gather_object(gathered, states[0])
-            states = gathered
         return {
             "kind": KIND,
             "config": detector_config_to_dict(config),
@@ -249,119 +200,39 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
-            "step": step,
-            "best": best,
-            "bad_validations": bad_vals,
-            "rng": states,
-            "train_seconds": seconds_before + time.time() - t_start,
-            "train_images_per_s": images_per_s(),
+            **run.state(gen),
             "stopped": finished,
         }
 
-    batches = GlobalBatchSampler(
-        len(train_set),
-        config.batch_size,
-        info.rank,
-        info.world_size,
-        config.seed,
-        start_step=step,
-        max_steps=config.max_steps,
-    )
-    loader = DataLoader(
-        train_set,
-        batch_sampler=batches,
-        num_workers=config.num_workers,
-        pin_memory=device.type == "cuda",
-    )
     stopped = "max_steps"
-    t_start = time.time()
-    t_wait = time.perf_counter()
     model.train()
-    for keys_batch in loader:
-        t0 = time.perf_counter()
-        wait_time += t0 - t_wait
-        batch = _to(keys_batch, device)
+    for batch in run.batches(train_set, config.batch_size, config.seed, config.num_workers):
         image = batch["image"]
         if config.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bfloat16"):
             out = ddp(image)
         loss, terms = detector_loss(config.losses, out, batch)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip)
-        if torch.isfinite(grad_norm):
-            optimizer.step()
-        scheduler.step()
-        step += 1
-        n_imgs += batch["image"].shape[0]
-        t_wait = time.perf_counter()
-        compute_time += t_wait - t0
-        if info.is_main and (step % config.log_every == 0 or step == config.max_steps):
-            values = {
-                "loss": float(loss.detach()),
-                **{f"loss/{k}": v for k, v in terms.items()},
-                "lr": scheduler.get_last_lr()[0],
-                "grad_norm": float(grad_norm),
-                "images_per_s": images_per_s(),
-                "data_wait_fraction": wait_fraction(),
-            }
-            logs.write(step, values)
-            if on_log is not None:
-                on_log(step, config.max_steps, values)
+        grad_norm = optimizer_step(loss, params, optimizer, scheduler, config.optim.grad_clip)
+        run.step_done(batch["image"].shape[0])
+        if run.is_log_step(config.log_every):
+            run.log(run.train_values(loss, terms, scheduler.get_last_lr()[0], grad_norm))
         if config.time_limit_min:
             # rank 0's clock decides for every process, so that no process waits on a stopped one
-            over = torch.tensor(float(time.time() - t_start > 60 * config.time_limit_min), device=device)
+            over = torch.tensor(float(run.over_time(config.time_limit_min)), device=device)
             if info.world_size > 1:
                 torch.distributed.broadcast(over, 0)
             if over.item():
                 stopped = "time_limit"
         # validated at the last step too when the time limit stops the run, so best.pt sees the last weights
-        if step % config.val_every == 0 or step == config.max_steps or stopped == "time_limit":
-            improved = False
-            if info.is_main:
-                metrics = validate_detector(model, ds, val_full, config, device)
-                improved = metrics["val/recall"] > best
-                if improved:
-                    best, bad_vals = metrics["val/recall"], 0
-                else:
-                    bad_vals += 1
-                metrics["val/best_recall"] = best
-                logs.write(step, metrics)
-                if on_log is not None:
-                    on_log(step, config.max_steps, metrics)
-            flags = torch.tensor([best, float(bad_vals), float(improved)], device=device)
-            if info.world_size > 1:
-                torch.distributed.broadcast(flags, 0)
-            best, bad_vals, improved = float(flags[0]), int(flags[1]), bool(flags[2])
-            state = payload()
-            if info.is_main:
-                if improved:
-                    save_checkpoint(run_dir / "best.pt", state)
-                save_checkpoint(run_dir / "last.pt", state)
-            if config.patience and bad_vals >= config.patience:
+        if run.step % config.val_every == 0 or run.step == config.max_steps or stopped == "time_limit":
+            metrics = validate_detector(model, ds, val_full, config, device) if info.is_main else None
+            run.validated(metrics, "val/recall", "val/best_recall", payload)
+            if config.patience and run.bad_validations >= config.patience:
                 stopped = "early_stop"
-        elif step % config.checkpoint_every == 0:
-            state = payload()
-            if info.is_main:
-                save_checkpoint(run_dir / "last.pt", state)
+        elif run.step % config.checkpoint_every == 0:
+            run.checkpoint(payload())
         if stopped != "max_steps":
             break
-    state = payload(finished=stopped != "time_limit")
-    if info.is_main:
-        save_checkpoint(run_dir / "last.pt", state)
-        if not (run_dir / "best.pt").exists():
-            save_checkpoint(run_dir / "best.pt", state)
-        summary = {
-            "step": step,
-            "stopped": stopped,
-            "best_val_recall": best,
-            "train_images_per_s": images_per_s(),
-            "data_wait_fraction": wait_fraction(),
-            "train_seconds": seconds_before + time.time() - t_start,
-            "world_size": info.world_size,
-        }
-        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-        logs.close()
-    barrier(info)
-    return DetectorTrainResult(run_dir, step, stopped, best, images_per_s(), wait_fraction())
+    run.finish(payload(finished=stopped != "time_limit"), stopped, "best_val_recall")
+    return DetectorTrainResult(run_dir, run.step, stopped, run.best, run.images_per_s(), run.wait_fraction())

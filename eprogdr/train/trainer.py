@@ -12,11 +12,6 @@ EPro-PnP. Validation runs on the last ``val_scenes`` scenes of the split (disjoi
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
-import random
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,11 +19,9 @@ from typing import Any
 import numpy as np
 import timm.optim
 import torch
-import yaml
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
-from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.data.object_geometry import object_geometries
 from eprogdr.data.roi_dataset import RoiDataset
@@ -38,11 +31,12 @@ from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.layer import EProPnP, EProPnPOptions
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.pnp.solve import solve_pnp
-from eprogdr.train.checkpoint import load_checkpoint, save_checkpoint
+from eprogdr.train.checkpoint import load_checkpoint
 from eprogdr.train.config import PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
-from eprogdr.train.distributed import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
+from eprogdr.train.distributed import DistInfo, all_reduce_mean, init_distributed, shutdown
+from eprogdr.train.holdout import evenly_spaced, held_out_scenes
 from eprogdr.train.losses import ObjectTensors, total_loss
-from eprogdr.train.sampler import GlobalBatchSampler
+from eprogdr.train.run import OnLog, TrainingRun, open_run_dir, optimizer_step, to_device
 from eprogdr.train.schedule import lr_factor
 
 NET_INPUTS = ("roi_img", "class_index", "coord2d", "x2d", "center", "box_wh", "zoom", "scale", "K")
@@ -91,10 +85,6 @@ def set_trainable(model: EProGDR, phase: int) -> None:
         p.requires_grad_(False)
 
 
-def _to(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
 def _forward(model, batch: dict[str, torch.Tensor], config: TrainConfig) -> NetworkOutput:
     inputs = {k: batch[k] for k in NET_INPUTS}
     if config.channels_last:
@@ -102,20 +92,6 @@ def _forward(model, batch: dict[str, torch.Tensor], config: TrainConfig) -> Netw
     device = inputs["roi_img"].device.type
     with torch.autocast(device, dtype=torch.bfloat16, enabled=config.precision == "bfloat16"):
         return model(**inputs)
-
-
-def _rng_state(gen: torch.Generator) -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "generator": gen.get_state(), "python": random.getstate()}
-
-
-def _set_rng_state(state: dict[str, Any], gen: torch.Generator) -> None:
-    torch.set_rng_state(state["torch"])
-    gen.set_state(state["generator"])
-    random.setstate(_tuples(state["python"]))
-
-
-def _tuples(x):
-    return tuple(_tuples(v) for v in x) if isinstance(x, list | tuple) else x
 
 
 def pose_accuracy(T_est: np.ndarray, T_gt: np.ndarray, obj_ids: np.ndarray, geoms: dict) -> float:
@@ -149,7 +125,7 @@ def validate(
     n = 0
     T_est, T_gt, ids = [], [], []
     for batch in loader:
-        batch = _to(batch, device)
+        batch = to_device(batch, device)
         out = _forward(model, batch, config)
         _, terms = total_loss(dense, out, batch, objects)
         b = batch["roi_img"].shape[0]
@@ -173,40 +149,6 @@ def validate(
     return metrics
 
 
-class _Logs:
-    """Rank-0 metrics: JSON lines and TensorBoard (created lazily so other ranks write nothing)."""
-
-    def __init__(self, run_dir: Path):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.jsonl = open(run_dir / "metrics.jsonl", "a", encoding="utf-8")  # noqa: SIM115
-        self.tb = SummaryWriter(str(run_dir / "tb"))
-
-    def write(self, step: int, values: dict[str, float]) -> None:
-        clean = {k: (v if math.isfinite(v) else None) for k, v in values.items()}
-        self.jsonl.write(json.dumps({"step": step, "time": time.time(), **clean}) + "\n")
-        self.jsonl.flush()
-        for k, v in values.items():
-            if math.isfinite(v):
-                self.tb.add_scalar(k, v, step)
-        self.tb.flush()
-
-    def close(self) -> None:
-        self.jsonl.close()
-        self.tb.close()
-
-
-def _check_run_dir(run_dir: Path, resume: bool) -> None:
-    if resume:
-        if not (run_dir / "last.pt").is_file():
-            raise InputError("--resume: no last.pt checkpoint in this run folder", path=run_dir)
-    elif run_dir.exists() and any(run_dir.iterdir()):
-        raise InputError(
-            "run folder exists and is not empty: pass --resume to continue it, or choose a new folder",
-            path=run_dir,
-        )
-
-
 def train(
     config: TrainConfig,
     dataset_dir: str | Path,
@@ -215,7 +157,7 @@ def train(
     *,
     init: str | Path | None = None,
     resume: bool = False,
-    on_log: Callable[[int, int, dict[str, float]], None] | None = None,
+    on_log: OnLog | None = None,
 ) -> TrainResult:
     """Train one phase; ``on_log(step, max_steps, values)`` is called on rank 0 at every log step."""
     if phase not in (1, 2):
@@ -231,8 +173,7 @@ def train(
 def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: DistInfo) -> TrainResult:
     if config.threads:
         torch.set_num_threads(config.threads)
-    _check_run_dir(run_dir, resume)
-    ckpt = load_checkpoint(run_dir / "last.pt") if resume else None
+    ckpt = open_run_dir(run_dir, resume)
     if ckpt is not None:
         config = config_from_mapping(ckpt["config"])
         if ckpt["phase"] != phase:
@@ -256,15 +197,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         raise InputError(
             f"checkpoint is for objects {list(init_ckpt['obj_ids'])}, the run for {list(obj_ids)}", path=init
         )
-    scenes = ds.scene_ids(config.split)
-    if len(scenes) <= config.val_scenes:
-        raise InputError(
-            f"split {config.split!r} has {len(scenes)} scene(s); {config.val_scenes} are held "
-            "out for validation and at least one must remain",
-            path=ds.split_dir(config.split),
-        )
-    train_scenes = scenes[: len(scenes) - config.val_scenes]
-    val_scenes = scenes[len(scenes) - config.val_scenes :]
+    train_scenes, val_scenes = held_out_scenes(ds, config.split, config.val_scenes)
     geoms = object_geometries(
         {o: models[o] for o in obj_ids}, num_model_points=config.num_model_points, seed=config.seed
     )
@@ -286,8 +219,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         )
 
     train_set, val_set = rois(train_scenes, True), rois(val_scenes, False)
-    keep = np.linspace(0, len(val_set) - 1, min(config.val_max_rois, len(val_set))).round().astype(int)
-    val_subset = torch.utils.data.Subset(val_set, sorted(set(keep.tolist())))
+    val_subset = torch.utils.data.Subset(val_set, evenly_spaced(len(val_set), config.val_max_rois))
 
     device = info.device
     torch.manual_seed(config.seed + info.rank)
@@ -316,45 +248,28 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         optimizer, lambda s: lr_factor(s, pcfg.max_steps, pcfg.optim)
     )
     gen = torch.Generator(device=device).manual_seed(config.seed * 7919 + info.rank)
-    step, best, bad_vals, seconds_before = 0, -1.0, 0, 0.0
+    run = TrainingRun(run_dir, info, pcfg.max_steps, on_log, ckpt)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         epro.load_state_dict(ckpt["epropnp"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
-        step, best, bad_vals = int(ckpt["step"]), float(ckpt["best"]), int(ckpt["bad_validations"])
-        seconds_before = float(ckpt["train_seconds"])
-        _set_rng_state(ckpt["rng"][info.rank] if info.rank < len(ckpt["rng"]) else ckpt["rng"][0], gen)
+        run.restore_rng(ckpt, gen)
     ddp = DistributedDataParallel(model) if info.world_size > 1 else model
     objects = object_tensors(geoms, obj_ids, device)
     n_points = net.output_res**2
 
-    logs = None
-    if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(
-            run_dir / "config.yaml",
-            yaml.safe_dump(
-                {
-                    **config_to_dict(config),
-                    "resolved_for": {
-                        "phase": phase,
-                        "dataset": str(dataset_dir),
-                        "init": None if init is None else str(init),
-                        "world_size": info.world_size,
-                    },
-                },
-                sort_keys=False,
-            ),
-        )
-        logs = _Logs(run_dir)
+    run.write_config(
+        config_to_dict(config),
+        {
+            "phase": phase,
+            "dataset": str(dataset_dir),
+            "init": None if init is None else str(init),
+            "world_size": info.world_size,
+        },
+    )
 
     def payload(finished: bool = False) -> dict[str, Any]:
-        states = [_rng_state(gen)]
-        if info.world_size > 1:
-            gathered: list[Any] = [None] * info.world_size
-            torch.distributed.all_gather_object(gathered, states[0])
-            states = gathered
         return {
             "config": config_to_dict(config),
             "phase": phase,
@@ -363,46 +278,15 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
             "epropnp": epro.state_dict(),
             "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
-            "step": step,
-            "best": best,
-            "bad_validations": bad_vals,
-            "rng": states,
             "n_train_points": n_points,
-            "train_seconds": seconds_before + time.time() - t_start,
-            "train_images_per_s": images_per_s(),
+            **run.state(gen),
             "finished": finished,
         }
 
-    batches = GlobalBatchSampler(
-        len(train_set),
-        pcfg.batch_size,
-        info.rank,
-        info.world_size,
-        config.seed,
-        start_step=step,
-        max_steps=pcfg.max_steps,
-    )
-    loader = DataLoader(
-        train_set,
-        batch_sampler=batches,
-        num_workers=config.num_workers,
-        persistent_workers=False,
-        pin_memory=device.type == "cuda",
-    )
     val_loader = DataLoader(val_subset, batch_size=max(pcfg.batch_size // info.world_size, 1), num_workers=0)
-    compute_time, wait_time, n_imgs = 0.0, 0.0, 0
-
-    def images_per_s() -> float:
-        return n_imgs * info.world_size / max(compute_time + wait_time, 1e-9)
-
     stopped = "max_steps"
-    t_start = time.time()
-    t_wait = time.perf_counter()
     model.train()
-    for keys_batch in loader:
-        t0 = time.perf_counter()
-        wait_time += t0 - t_wait
-        batch = _to(keys_batch, device)
+    for batch in run.batches(train_set, pcfg.batch_size, config.seed, config.num_workers):
         out = _forward(ddp, batch, config)
         pnp_out = None
         if phase == 2:
@@ -419,86 +303,25 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
                 generator=gen,
             )
         loss, terms = total_loss(pcfg.losses, out, batch, objects, pnp_out)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, pcfg.optim.grad_clip)
-        if torch.isfinite(grad_norm):
-            optimizer.step()
-        scheduler.step()
-        step += 1
-        b = batch["roi_img"].shape[0]
-        n_imgs += b
-        t_wait = time.perf_counter()
-        compute_time += t_wait - t0
-        if info.is_main and (step % pcfg.log_every == 0 or step == pcfg.max_steps):
-            values = {
-                "loss": float(loss.detach()),
-                **{f"loss/{k}": v for k, v in terms.items()},
-                "lr": scheduler.get_last_lr()[0],
-                "grad_norm": float(grad_norm),
-                "images_per_s": images_per_s(),
-                "data_wait_fraction": wait_time / max(wait_time + compute_time, 1e-9),
-            }
+        grad_norm = optimizer_step(loss, params, optimizer, scheduler, pcfg.optim.grad_clip)
+        run.step_done(batch["roi_img"].shape[0])
+        if run.is_log_step(pcfg.log_every):
+            values = run.train_values(loss, terms, scheduler.get_last_lr()[0], grad_norm)
             if phase == 2:
                 values["eta"] = float(epro.mc_loss.normalizer)
-            logs.write(step, values)
-            if on_log is not None:
-                on_log(step, pcfg.max_steps, values)
-        if step % pcfg.val_every == 0 or step == pcfg.max_steps:
-            improved = False
+            run.log(values)
+        if run.step % pcfg.val_every == 0 or run.step == pcfg.max_steps:
+            metrics = None
             if info.is_main:
                 metrics = validate(model, val_loader, phase, pcfg, objects, geoms, device, config)
-                metric = metrics["val/add_s_0.1d"]
-                improved = metric > best
-                if improved:
-                    best, bad_vals = metric, 0
-                else:
-                    bad_vals += 1
-                metrics["val/best_add_s_0.1d"] = best
-                logs.write(step, metrics)
-                if on_log is not None:
-                    on_log(step, pcfg.max_steps, metrics)
-            flags = torch.tensor([best, float(bad_vals), float(improved)], device=device)
-            if info.world_size > 1:
-                torch.distributed.broadcast(flags, 0)
-            best, bad_vals, improved = float(flags[0]), int(flags[1]), bool(flags[2])
-            state = payload()
-            if info.is_main:
-                if improved:
-                    save_checkpoint(run_dir / "best.pt", state)
-                save_checkpoint(run_dir / "last.pt", state)
-            if pcfg.patience and bad_vals >= pcfg.patience:
+            run.validated(metrics, "val/add_s_0.1d", "val/best_add_s_0.1d", payload)
+            if pcfg.patience and run.bad_validations >= pcfg.patience:
                 stopped = "early_stop"
-        elif step % pcfg.checkpoint_every == 0:
-            state = payload()
-            if info.is_main:
-                save_checkpoint(run_dir / "last.pt", state)
-        if (
-            stopped == "max_steps"
-            and config.time_limit_min
-            and time.time() - t_start > 60 * config.time_limit_min
-        ):
+        elif run.step % pcfg.checkpoint_every == 0:
+            run.checkpoint(payload())
+        if stopped == "max_steps" and run.over_time(config.time_limit_min):
             stopped = "time_limit"
         if stopped != "max_steps":
             break
-    state = payload(finished=stopped != "time_limit")
-    if info.is_main:
-        save_checkpoint(run_dir / "last.pt", state)
-        if not (run_dir / "best.pt").exists():
-            save_checkpoint(run_dir / "best.pt", state)
-        summary = {
-            "phase": phase,
-            "step": step,
-            "stopped": stopped,
-            "best_val_add_s_0.1d": best,
-            "train_images_per_s": images_per_s(),
-            "data_wait_fraction": wait_time / max(wait_time + compute_time, 1e-9),
-            "train_seconds": seconds_before + time.time() - t_start,
-            "world_size": info.world_size,
-        }
-        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-        logs.close()
-    barrier(info)
-    return TrainResult(
-        run_dir, step, stopped, best, images_per_s(), wait_time / max(wait_time + compute_time, 1e-9)
-    )
+    run.finish(payload(finished=stopped != "time_limit"), stopped, "best_val_add_s_0.1d", phase=phase)
+    return TrainResult(run_dir, run.step, stopped, run.best, run.images_per_s(), run.wait_fraction())
