@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import typer
-from rich.console import Console, Group
-from rich.live import Live
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from rich.console import Console
 
+from eprogdr.cli_support import cli_errors, is_rank0, progress_bar, train_with_live_table
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
-from eprogdr.train.cli import _fail
 
 _SHOWN = (
     "loss",
@@ -46,55 +42,22 @@ def train_detector_command(
     from eprogdr.detector.config import DetectorTrainConfig, load_detector_config
     from eprogdr.detector.trainer import train_detector  # torch and timm: only when the command runs
 
-    main = int(os.environ.get("RANK", "0")) == 0
+    main = is_rank0()
     console = Console()
-    try:
+    with cli_errors():
         cfg = load_detector_config(config) if config is not None else DetectorTrainConfig()
-        progress = Progress(
-            TextColumn("detector"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+        result = train_with_live_table(
+            lambda on_log: train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log),
+            label="detector",
+            max_steps=cfg.max_steps,
+            shown=_SHOWN,
+            val_key="val/recall",
+            describe_val=lambda v: (
+                f"val recall@IoU{cfg.val_iou:g} {v['val/recall']:.3f}, precision {v['val/precision']:.3f}"
+            ),
+            console=console,
+            main=main,
         )
-        task = progress.add_task("train", total=cfg.max_steps)
-        latest: dict[str, float] = {}
-
-        def table() -> Table:
-            t = Table(show_header=True, header_style="bold")
-            t.add_column("metric")
-            t.add_column("value", justify="right")
-            for k in _SHOWN:
-                if k in latest:
-                    t.add_row(k, f"{latest[k]:.4g}")
-            return t
-
-        live = (
-            Live(Group(progress, table()), console=console, refresh_per_second=2, transient=False)
-            if main and console.is_terminal
-            else None
-        )
-
-        def on_log(step: int, total: int, values: dict[str, float]) -> None:
-            latest.update(values)
-            progress.update(task, completed=step)
-            if live is not None:
-                live.update(Group(progress, table()))
-            elif main and "val/recall" in values:
-                console.print(
-                    f"step {step}/{total}: val recall@IoU{cfg.val_iou:g} {values['val/recall']:.3f}, "
-                    f"precision {values['val/precision']:.3f}",
-                    highlight=False,
-                )
-            elif main:
-                console.print(
-                    f"step {step}/{total}: loss {values['loss']:.4f} ({values['images_per_s']:.1f} img/s)",
-                    highlight=False,
-                )
-
-        if live is not None:
-            with live:
-                result = train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log)
-        else:
-            result = train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log)
-    except InputError as err:
-        raise _fail(err) from None
     if main:
         console.print(
             f"detector: stopped at step {result.step} ({result.stopped}); best validation recall "
@@ -129,7 +92,7 @@ def detect_command(
     from eprogdr.detector.recall import detection_recall
 
     console = Console()
-    try:
+    with cli_errors(out):
         ckpt_path = resolve_checkpoint(checkpoint)
         check_output(out, inputs={"--checkpoint": ckpt_path}, dataset=dataset, overwrite=overwrite)
         changes = {
@@ -155,14 +118,7 @@ def detect_command(
             raise InputError(f"split {split!r} has no image", path=ds.split_dir(split))
         dets = []
         t0 = time.perf_counter()
-        with Progress(
-            TextColumn("detect"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=not console.is_terminal,
-        ) as progress:
+        with progress_bar("detect", console, disable=not console.is_terminal) as progress:
             task = progress.add_task("images", total=len(records))
             for start in range(0, len(records), DETECT_BATCH):
                 chunk = records[start : start + DETECT_BATCH]
@@ -173,10 +129,6 @@ def detect_command(
                 progress.update(task, completed=start + len(chunk))
         seconds = time.perf_counter() - t0
         write_detections_json(out, dets)
-    except InputError as err:
-        raise _fail(err) from None
-    except OSError as err:
-        raise _fail(InputError(f"cannot write the output ({err.strerror or err})", path=out)) from None
     console.print(
         f"{len(dets)} detection(s) in {len(records)} image(s), {1000 * seconds / len(records):.0f} ms per "
         f"image -> {out}",

@@ -7,21 +7,14 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.bop.detections import read_detections_json
 from eprogdr.bop.results import write_results_csv
+from eprogdr.cli_support import cli_errors, progress_bar
 from eprogdr.distribution import save_distributions
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
-
-
-def _fail(err: InputError) -> typer.Exit:
-    Console(stderr=True).print(
-        f"error: {err}", style="bold red", markup=False, highlight=False, soft_wrap=True
-    )
-    return typer.Exit(code=2)
 
 
 def predict_command(
@@ -48,7 +41,7 @@ def predict_command(
     from eprogdr.estimator.estimator import Estimator, EstimatorOptions
 
     console = Console()
-    try:
+    with cli_errors(out):
         det_path = None if detections == "gt" else Path(detections)
         inputs = {"--detections": det_path}
         check_output(out, inputs=inputs, dataset=dataset, overwrite=overwrite)
@@ -64,14 +57,7 @@ def predict_command(
         )
         est.check_models(models, ds.models_dir)
         t0 = time.perf_counter()
-        with Progress(
-            TextColumn("predict"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=not console.is_terminal,
-        ) as progress:
+        with progress_bar("predict", console, disable=not console.is_terminal) as progress:
             task = progress.add_task("images", total=None)
             pred = predict_split(
                 est,
@@ -84,10 +70,6 @@ def predict_command(
         save_distributions(out, pred.distributions)
         if results is not None:
             write_results_csv(results, pred.estimates)
-    except InputError as err:
-        raise _fail(err) from None
-    except OSError as err:
-        raise _fail(InputError(f"cannot write the output ({err.strerror or err})", path=out)) from None
     console.print(
         f"{len(pred.distributions)} distribution(s) from {len(pred.image_seconds)} image(s) in "
         f"{time.perf_counter() - t0:.1f} s ({mean_ms_per_roi(pred):.1f} ms per RoI) -> {out}"
@@ -113,9 +95,7 @@ def export_command(
     """Write a weights-only inference checkpoint (no optimizer state; float16 weights by default)."""
     from eprogdr.estimator.estimator import export_checkpoint
 
-    try:
+    with cli_errors():
         check_output(out, inputs={"--checkpoint": checkpoint}, overwrite=overwrite)
         export_checkpoint(checkpoint, out, half=not full_precision)
-    except InputError as err:
-        raise _fail(err) from None
     Console().print(f"{out} ({out.stat().st_size / 2**20:.1f} MiB)", markup=False, highlight=False)

@@ -13,24 +13,9 @@ from rich.console import Console
 
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.bop.results import read_results_csv, write_results_csv
-from eprogdr.errors import InputError
+from eprogdr.cli_support import cli_errors, write_error
 from eprogdr.metrics.evaluate import evaluate, ground_truth_estimates, scores_table, write_scores_json
 from eprogdr.output_paths import check_output
-
-_EXIT_INPUT_ERROR = 2
-
-
-def _fail(err: InputError) -> typer.Exit:
-    console = Console(stderr=True)
-    console.print(f"error: {err}", style="bold red", markup=False, highlight=False, soft_wrap=True)
-    return typer.Exit(code=_EXIT_INPUT_ERROR)
-
-
-def _write_error(err: OSError, out: Path) -> InputError:
-    # An output path that cannot be written (parent is a file, no permission, disk full) is a bad
-    # argument: report it like bad input instead of a traceback. Name the final path, not
-    # err.filename, which is the atomic writer's temporary file.
-    return InputError(f"cannot write the output ({err.strerror or err})", path=out)
 
 
 def eval_command(
@@ -42,7 +27,7 @@ def eval_command(
 ) -> None:
     """Score a BOP19 results CSV: AR (VSD, MSSD, MSPD) and ADD(-S) 0.1d, per object and overall."""
     console = Console()
-    try:
+    with cli_errors():
         if out is not None:
             check_output(out, inputs={"--results": results}, dataset=dataset, overwrite=overwrite)
         ds = BopDataset(dataset)
@@ -53,10 +38,8 @@ def eval_command(
             try:
                 write_scores_json(out, scores)
             except OSError as err:
-                raise _write_error(err, out) from None
+                raise write_error(err, out) from None
             console.print(f"scores written to {out}", markup=False, highlight=False)
-    except InputError as err:
-        raise _fail(err) from None
 
 
 def gt_results_command(
@@ -66,13 +49,11 @@ def gt_results_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
 ) -> None:
     """Write the ground truth of a split's targets as a BOP19 results CSV (score 1, time -1)."""
-    try:
+    with cli_errors():
         check_output(out, dataset=dataset, overwrite=overwrite)
         estimates = ground_truth_estimates(BopDataset(dataset), split)
         try:
             write_results_csv(out, estimates)
         except OSError as err:
-            raise _write_error(err, out) from None
-    except InputError as err:
-        raise _fail(err) from None
+            raise write_error(err, out) from None
     Console().print(f"{len(estimates)} ground-truth poses written to {out}", markup=False, highlight=False)

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import typer
-from rich.console import Console, Group
-from rich.live import Live
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from rich.console import Console
 
+from eprogdr.cli_support import cli_errors, is_rank0, train_with_live_table
 from eprogdr.errors import InputError
 from eprogdr.train.config import TrainConfig, load_config
 
@@ -27,13 +24,6 @@ _SHOWN = (
     "val/add_s_0.1d",
     "val/best_add_s_0.1d",
 )
-
-
-def _fail(err: InputError) -> typer.Exit:
-    Console(stderr=True).print(
-        f"error: {err}", style="bold red", markup=False, highlight=False, soft_wrap=True
-    )
-    return typer.Exit(code=2)
 
 
 def train_command(
@@ -55,59 +45,22 @@ def train_command(
     """Train EPRO-GDR on a BOP training split (single process, or under torchrun)."""
     from eprogdr.train.trainer import train  # torch and timm: only when the command runs
 
-    main = int(os.environ.get("RANK", "0")) == 0
+    main = is_rank0()
     console = Console()
-    try:
+    with cli_errors():
         if phase not in (1, 2):
             raise InputError(f"expected 1 or 2, got {phase}", field="--phase")
         cfg = load_config(config) if config is not None else TrainConfig()
-        progress = Progress(
-            TextColumn(f"phase {phase}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
+        result = train_with_live_table(
+            lambda on_log: train(cfg, dataset, phase, out, init=init, resume=resume, on_log=on_log),
+            label=f"phase {phase}",
+            max_steps=cfg.phase(phase).max_steps,
+            shown=_SHOWN,
+            val_key="val/add_s_0.1d",
+            describe_val=lambda v: f"val ADD(-S) 0.1d {v['val/add_s_0.1d']:.3f}",
             console=console,
+            main=main,
         )
-        task = progress.add_task("train", total=cfg.phase(phase).max_steps)
-        latest: dict[str, float] = {}
-
-        def table() -> Table:
-            t = Table(show_header=True, header_style="bold")
-            t.add_column("metric")
-            t.add_column("value", justify="right")
-            for k in _SHOWN:
-                if k in latest:
-                    t.add_row(k, f"{latest[k]:.4g}")
-            return t
-
-        live = (
-            Live(Group(progress, table()), console=console, refresh_per_second=2, transient=False)
-            if main and console.is_terminal
-            else None
-        )
-
-        def on_log(step: int, total: int, values: dict[str, float]) -> None:
-            latest.update(values)
-            progress.update(task, completed=step)
-            if live is not None:
-                live.update(Group(progress, table()))
-            elif main and "val/add_s_0.1d" in values:
-                console.print(
-                    f"step {step}/{total}: val ADD(-S) 0.1d {values['val/add_s_0.1d']:.3f}", highlight=False
-                )
-            elif main:
-                console.print(
-                    f"step {step}/{total}: loss {values['loss']:.4f} ({values['images_per_s']:.1f} img/s)",
-                    highlight=False,
-                )
-
-        if live is not None:
-            with live:
-                result = train(cfg, dataset, phase, out, init=init, resume=resume, on_log=on_log)
-        else:
-            result = train(cfg, dataset, phase, out, init=init, resume=resume, on_log=on_log)
-    except InputError as err:
-        raise _fail(err) from None
     if main:
         console.print(
             f"phase {phase}: stopped at step {result.step} ({result.stopped}); best validation "
