@@ -13,8 +13,8 @@ stages of ``sceneopt run`` are timed: detect, estimate (one batched ``Estimator.
 depth refinement where there is depth, unless ``--no-depth``), optimize with known and with unknown
 cameras (``sceneopt.optimize``: association or RANSAC, max-sum mixture factors, re-association,
 support policy ``--min-views``, 2 as ``sceneopt run``). Scores (``eprogdr.metrics``, BOP19 AR pooled
-over every target of the scenes run): single-view (each distribution's mode in its own image) and the fused scene reprojected
-into every view. Detector recall: ``eprogdr.detector.detection_recall`` at IoU 0.5 (visible boxes,
+over every target of the scenes run): single-view (each distribution's mode in its own image) and the
+fused scene reprojected into every view. Detector recall: ``eprogdr.detector.detection_recall`` at IoU 0.5 (visible boxes,
 ``visib_fract >= 0.1``). One table, then the targets: multi-view AR >= single-view AR + 0.10 (known
 and unknown cameras), recall >= 0.90, a 5-view scene (detect + estimate + optimize, known cameras)
 <= 10 s.
