@@ -7,17 +7,17 @@ time per scene by stage.
 
 The held-out split was made by ``eprogdr synth /work/data/heldout --split test --scenes 6 --views 5
 --seed 9001`` (640x480, all six built-in objects; a seed neither the training data (100) nor the demo
-(14) used); it is only read. For each box source (ground-truth boxes: every instance with
-``visib_fract >= 0.1``, its amodal box clipped to the image; the detector's boxes), per scene, the
-stages of ``sceneopt run`` are timed: detect, estimate (one batched ``Estimator.predict`` per image,
-depth refinement where there is depth, unless ``--no-depth``), optimize with known and with unknown
-cameras (``sceneopt.optimize``: association or RANSAC, max-sum mixture factors, re-association,
-support policy ``--min-views``, 2 as ``sceneopt run``). Scores (``eprogdr.metrics``, BOP19 AR pooled
-over every target of the scenes run): single-view (each distribution's mode in its own image) and the
-fused scene reprojected into every view. Detector recall: ``eprogdr.detector.detection_recall`` at IoU 0.5 (visible boxes,
-``visib_fract >= 0.1``). One table, then the targets: multi-view AR >= single-view AR + 0.10 (known
-and unknown cameras), recall >= 0.90, a 5-view scene (detect + estimate + optimize, known cameras)
-<= 10 s.
+(14) used); it is only read. For each box source (ground-truth boxes: every instance with ``visib_fract
+>= 0.1``, its amodal box clipped to the image; the detector's boxes), per scene, the stages of
+``sceneopt run`` are timed: detect, estimate (one batched ``Estimator.predict`` per image, depth
+refinement where there is depth, unless ``--no-depth``), optimize with known and with unknown cameras
+(``sceneopt.optimize``: association or RANSAC, max-sum mixture factors, re-association, support policy
+``--min-views``, 2 as ``sceneopt run``). Scores (``eprogdr.metrics``, BOP19 AR pooled over every target
+of the scenes run): single-view (each distribution's mode in its own image) and the fused scene
+reprojected into every view. Detector recall: ``eprogdr.detector.detection_recall`` at IoU 0.5 (visible
+boxes, ``visib_fract >= 0.1``). One table, then the targets: multi-view AR >= single-view AR + 0.10
+(known and unknown cameras), recall >= 0.90, a 5-view scene (detect + estimate + optimize, known
+cameras) <= 10 s.
 """
 
 from __future__ import annotations
