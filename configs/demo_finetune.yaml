@@ -14,7 +14,7 @@ phase1:
   log_every: 10
 phase2:
   batch_size: 32
-  max_steps: 400
+  max_steps: 300
   optim: {warmup_steps: 20}
   val_every: 50
   patience: 0

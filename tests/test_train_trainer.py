@@ -226,10 +226,15 @@ def test_the_documented_training_script_runs_on_the_tiny_config(tiny_train_datas
 
     script = TINY_CONFIG.parents[1] / "examples" / "train_estimator.sh"
     out = tmp_path / "model.pt"
-    args = [str(TINY_CONFIG), str(tiny_train_dataset), str(tmp_path / "run"), str(out)]
+    # the demo model's recipe: a second phase-1 cycle (FINETUNE_CONFIG) from the first, then phase 2
+    args = [str(TINY_CONFIG), str(tiny_train_dataset), str(tmp_path / "run"), str(out), str(TINY_CONFIG)]
     proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=600,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
+    lineage = [yaml.safe_load((tmp_path / "run" / p / "config.yaml").read_text())["resolved_for"]["init"]
+               for p in ("phase1", "phase1b", "phase2")]
+    assert lineage == [None, str(tmp_path / "run" / "phase1" / "last.pt"),
+                       str(tmp_path / "run" / "phase1b" / "last.pt")]
     est = Estimator.from_checkpoint(out, device="cpu")
     assert est.obj_ids == (1, 3, 5, 6)
     ck = load_checkpoint(out)
