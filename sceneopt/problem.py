@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from eprogdr.distribution import PoseDistribution
+from eprogdr.errors import InputError
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,6 +54,13 @@ class SceneDetection:
     outlier_weight: float
     outlier_covariance: np.ndarray
     distribution: PoseDistribution | None = None
+
+    def __post_init__(self) -> None:
+        if not self.components:
+            raise InputError(
+                f"detection {self.index} (view {self.view_id}): expected at least one mixture component",
+                field="components",
+            )
 
 
 @dataclass(frozen=True, eq=False)

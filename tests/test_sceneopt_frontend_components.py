@@ -97,6 +97,20 @@ def test_k_max_limits_components_and_weights_renormalise():
     np.testing.assert_allclose([c.weight for c in comps], [0.9 * 0.4 / 0.65, 0.9 * 0.25 / 0.65])
 
 
+def test_a_diffuse_distribution_becomes_one_broad_component_not_none():
+    # 512 rotations spread over SO(3), nearly equal weights, a narrow Laplace covariance: every 2 cm
+    # cluster is far under min_component_mass (an estimator's output for a detection it cannot resolve)
+    rng = np.random.default_rng(4)
+    samples = MODE @ make_pose(so3_exp(rng.normal(size=(512, 3)) * 2.0), np.zeros((512, 3)))
+    opts = ComponentOptions(min_component_mass=0.05)
+    dist = _dist(samples, rng.uniform(0.9, 1.1, 512))
+    comps, w_out, _ = compress_distribution(dist, np.eye(4)[None], CORNERS, opts)
+    assert len(comps) == 1 and np.isclose(comps[0].weight + w_out, 1.0)
+    np.testing.assert_allclose(comps[0].T_cam_obj[:3, 3], MODE[:3, 3], atol=1e-9)
+    # the rotation spread is the samples' (tens of degrees), far over the 0.6° Laplace floor
+    assert np.sqrt(np.linalg.eigvalsh(comps[0].covariance[:3, :3]).min()) > 0.5
+
+
 def test_make_detection_keeps_label_score_and_source():
     rng = np.random.default_rng(3)
     samples = MODE @ se3_exp(rng.normal(size=(50, 6)) * 0.005)
@@ -131,3 +145,10 @@ def test_bad_options_are_rejected():
         ComponentOptions(k_max=0)
     with pytest.raises(InputError, match="outlier_weight"):
         ComponentOptions(outlier_weight=1.0)
+
+
+def test_a_detection_without_components_is_refused():
+    from sceneopt.problem import SceneDetection
+
+    with pytest.raises(InputError, match=r"components: detection 3 \(view 1\): expected at least one"):
+        SceneDetection(3, 1, 1, 0.9, (), 0.05, np.eye(6))

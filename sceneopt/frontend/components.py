@@ -40,7 +40,8 @@ class ComponentOptions:
         displacement under the Laplace covariance (a unimodal posterior stays one component) ...
     cluster_radius_max_fraction: ... but at most this fraction of the bounding-box diagonal (a
         degenerate Laplace covariance must not merge distinct modes).
-    min_component_mass: clusters lighter than this (fraction of the total mass) are dropped.
+    min_component_mass: clusters lighter than this (fraction of the total mass) are dropped; when all
+        are, the detection gets one broad component (all its samples about the mode).
     mean_iterations: Log/Exp iterations of the SE(3) mean.
     max_leaders: clustering stops after this many clusters (heaviest samples first); samples left
         over from a diffuse cloud are not represented (the outlier component covers them).
@@ -183,13 +184,17 @@ def compress_distribution(
     clustered = label >= 0
     mass = np.bincount(label[clustered], weights=w[clustered], minlength=n_clusters) / w.sum()
     kept = [c for c in np.argsort(-mass)[: opt.k_max] if mass[c] >= opt.min_component_mass]
-    total = float(mass[kept].sum())
+    clusters = [(label == c, X[order[np.argmax((label == c)[order])]], float(mass[c])) for c in kept]
+    if not clusters:
+        # A diffuse posterior (every cluster lighter than min_component_mass, e.g. rotations spread over
+        # SO(3)) is still a detection: one broad component, the weighted spread of all its samples
+        # about the mode.
+        clusters = [(np.ones(len(w), bool), np.asarray(dist.mode, dtype=np.float64), 1.0)]
+    total = sum(m for _, _, m in clusters)
 
     R_mode = np.asarray(dist.mode, dtype=np.float64)[:3, :3]
     comps = []
-    for c in kept:
-        members = label == c
-        leader = X[order[np.argmax(members[order])]]
+    for members, leader, m in clusters:
         mu, xi = _cluster_mean(X[members], w[members], leader, sym, pts, opt.mean_iterations)
         wm = w[members] / w[members].sum()
         sample_cov = (xi * wm[:, None]).T @ xi
@@ -200,7 +205,7 @@ def compress_distribution(
         _check_spd(cov, f"components[{len(comps)}].covariance")
         comps.append(
             MixtureComponent(
-                T_cam_obj=mu, covariance=cov, weight=float((1.0 - opt.outlier_weight) * mass[c] / total)
+                T_cam_obj=mu, covariance=cov, weight=float((1.0 - opt.outlier_weight) * m / total)
             )
         )
     return tuple(comps), float(opt.outlier_weight), opt.outlier_covariance
