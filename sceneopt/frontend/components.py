@@ -1,11 +1,14 @@
 """Compress a pose distribution into a few Gaussian mixture components plus an outlier component.
 
-Samples are clustered greedily (heaviest unassigned sample = new centre; every sample within the
-clustering radius of it, by the symmetry-aware corner distance, joins). Each cluster gets a
+Samples are clustered greedily: the first centre is the distribution's mode, then the heaviest
+unassigned sample is each new centre; every sample within the clustering radius of a centre, by the
+symmetry-aware corner distance, joins it. The mode's cluster keeps the mode as its mean: it is the
+solver's optimum, while a mean of importance-weighted samples carries their Monte-Carlo noise (with
+a few hundred samples and a low effective sample size, centimetres). Every other cluster gets a
 weighted SE(3) mean by iterated Log/Exp, with every sample first aligned to its symmetry copy
-nearest the current mean (so a spread along a continuous symmetry becomes one component), a
-covariance = weighted sample covariance in the tangent at the mean, floored by the Laplace
-covariance so it is never smaller, and a weight = its posterior mass. The ``k_max`` heaviest
+nearest the current mean (so a spread along a continuous symmetry becomes one component). Each
+cluster's covariance is the weighted sample covariance in the tangent at its mean, floored by the
+Laplace covariance so it is never smaller, and its weight is its posterior mass. The ``k_max`` heaviest
 clusters are kept and share ``1 - outlier_weight``; the outlier component is a broad Gaussian on
 the top component.
 """
@@ -168,34 +171,38 @@ def compress_distribution(
         min(opt.cluster_sigmas * corner_sigma(laplace, pts), opt.cluster_radius_max_fraction * diag),
     )
 
+    mode = np.asarray(dist.mode, dtype=np.float64)
     order = np.argsort(-w)
     label = np.full(len(w), -1)
-    n_clusters = 0
+    d, _ = symmetric_distance(X, mode, pts, sym)
+    label[d <= radius] = 0
+    centres = [mode]
     for i in order:
         if label[i] >= 0:
             continue
-        if n_clusters >= opt.max_leaders:
+        if len(centres) >= opt.max_leaders:
             break  # the rest of a diffuse cloud: too light to become one of the k_max components
         free = np.flatnonzero(label < 0)
         d, _ = symmetric_distance(X[free], X[i], pts, sym)
-        label[free[d <= radius]] = n_clusters
-        label[i] = n_clusters
-        n_clusters += 1
+        label[free[d <= radius]] = len(centres)
+        label[i] = len(centres)
+        centres.append(X[i])
     clustered = label >= 0
-    mass = np.bincount(label[clustered], weights=w[clustered], minlength=n_clusters) / w.sum()
-    kept = [c for c in np.argsort(-mass)[: opt.k_max] if mass[c] >= opt.min_component_mass]
-    clusters = [(label == c, X[order[np.argmax((label == c)[order])]], float(mass[c])) for c in kept]
+    mass = np.bincount(label[clustered], weights=w[clustered], minlength=len(centres)) / w.sum()
+    kept = [int(c) for c in np.argsort(-mass)[: opt.k_max] if mass[c] >= opt.min_component_mass]
+    clusters = [(label == c, centres[c], float(mass[c]), c == 0) for c in kept]
     if not clusters:
         # A diffuse posterior (every cluster lighter than min_component_mass, e.g. rotations spread over
         # SO(3)) is still a detection: one broad component, the weighted spread of all its samples
         # about the mode.
-        clusters = [(np.ones(len(w), bool), np.asarray(dist.mode, dtype=np.float64), 1.0)]
-    total = sum(m for _, _, m in clusters)
+        clusters = [(np.ones(len(w), bool), mode, 1.0, True)]
+    total = sum(c[2] for c in clusters)
 
-    R_mode = np.asarray(dist.mode, dtype=np.float64)[:3, :3]
+    R_mode = mode[:3, :3]
     comps = []
-    for members, leader, m in clusters:
-        mu, xi = _cluster_mean(X[members], w[members], leader, sym, pts, opt.mean_iterations)
+    for members, centre, m, at_mode in clusters:
+        iterations = 0 if at_mode else opt.mean_iterations
+        mu, xi = _cluster_mean(X[members], w[members], centre, sym, pts, iterations)
         wm = w[members] / w[members].sum()
         sample_cov = (xi * wm[:, None]).T @ xi
         # Laplace covariance transported to the mean: the same object-centred perturbation, expressed
