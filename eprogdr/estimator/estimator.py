@@ -307,13 +307,14 @@ class Estimator:
         return result
 
     def _depth_prior(self, out: NetworkOutput, batch, cands, depth, K, crops, mask, detections) -> DepthPrior:
-        """The mode that ``pose_distribution`` will find, refined against the depth image per RoI."""
+        """Each RoI's depth, measured at its image-only mode (the one ``pose_distribution`` starts from)
+        by GDRNPP's refinement against the depth image; σ = inf where it measured nothing."""
         o, R = self.options, self.model.config.output_res
         sol = posterior_mode(
             out.x3d, out.x2d, out.w2d, batch["K"], n_train_points=self.n_train_points, candidates=cands
         )
         modes = sol.T_cam_obj.double().cpu().numpy()
-        t, sigma = modes[:, :3, 3].copy(), np.full(len(detections), np.inf)
+        z, sigma = modes[:, 2, 3].copy(), np.full(len(detections), np.inf)
         for i, det in enumerate(detections):
             if not bool(sol.valid[i]):
                 continue
@@ -330,9 +331,9 @@ class Estimator:
                 threshold=o.depth_refine_threshold,
                 sigma_min=o.depth_sigma_min,
             )
-            t[i] += ref.dt
+            z[i] += ref.dt[2]
             sigma[i] = ref.sigma
-        return DepthPrior(torch.from_numpy(t[:, 2]), torch.from_numpy(sigma))
+        return DepthPrior(torch.from_numpy(z), torch.from_numpy(sigma))
 
     # ------------------------------------------------------------------------------ DistributionSource
 
