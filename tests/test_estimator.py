@@ -132,7 +132,7 @@ def test_the_estimator_is_a_distribution_source(estimator, dataset):
     assert [(d.scene_id, d.im_id) for d in out] == [(0, 0)] * n_valid
 
 
-def test_depth_refinement_recovers_the_depth_and_moves_every_sample():
+def test_depth_refinement_recovers_the_depth_and_says_how_sure_it_is():
     mesh = trimesh.creation.box(extents=(0.06, 0.05, 0.04))
     K = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]])
     T_true = np.eye(4)
