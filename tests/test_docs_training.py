@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,6 +42,7 @@ def test_the_block_is_the_whole_chain():
     ]
 
 
+@pytest.mark.slow
 def test_training_block_runs(tmp_path):
     trimesh.creation.box(extents=(60.0, 40.0, 20.0)).export(tmp_path / "my_part.ply")
     for cmd in training_commands():

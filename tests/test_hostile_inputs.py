@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -162,7 +163,9 @@ def test_synth_cli_overwrite_flag_and_exit_2(synth_test_split, tmp_path):
 )
 def test_synth_size_bounds_refused_fast_with_the_estimate(tmp_path, scenes, expected):
     size = ["--width", "8", "--height", "8", "--views", "1"] if scenes == "2000000" else []
+    t0 = time.perf_counter()
     res = runner.invoke(eprogdr_app, ["synth", str(tmp_path / "big"), "--scenes", scenes, *size])
+    assert time.perf_counter() - t0 < 10.0  # it took 25 s (a set of every scene id) before the check
     assert res.exit_code == 2
     out = _flat(res.output)
     assert "--scenes" in out and expected in out

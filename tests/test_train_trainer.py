@@ -221,6 +221,7 @@ def test_torchrun_trains_with_two_cpu_processes(tiny_train_dataset, tmp_path):
     assert len((out / "metrics.jsonl").read_text().splitlines()) >= 4  # rank 0 alone writes the log
 
 
+@pytest.mark.slow
 def test_the_documented_training_script_runs_on_the_tiny_config(tiny_train_dataset, tmp_path):
     from eprogdr.estimator import Estimator
 

@@ -403,7 +403,8 @@ def generate_dataset_stats(
         raise InputError("the output path exists and is not a folder", path=out)
     split_dir = out / config.split
     on_disk = set(_scene_dirs(split_dir))
-    _check_size(out, config, config.n_scenes - len(on_disk & set(range(config.n_scenes))))
+    # (not set(range(n_scenes)): a hostile --scenes 100000000 would build a set of 10^8 ints first)
+    _check_size(out, config, config.n_scenes - sum(0 <= s < config.n_scenes for s in on_disk))
     models = load_object_set(config)
     fingerprint = config.fingerprint(models_digest(models))
     plan = _plan_dataset_files(out, config, models, fingerprint, overwrite)
