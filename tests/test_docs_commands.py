@@ -4,9 +4,7 @@ A page's ``bash`` blocks run in order as one script (``set -euo pipefail``) in a
 virtual environment's ``bin/`` first on PATH, as a reader would paste them. Blocks that cannot run
 here (option synopses, real datasets that are not shipped, runs of hours) are ``console`` blocks:
 illustrative only, and kept few. One substitution: ``sceneopt view`` opens a window, so it runs with
-``--help`` (``tests/test_sceneopt_cli_view.py`` covers the viewer). Pages that use the shipped demo
-checkpoints are skipped while ``eprogdr/checkpoints/`` lacks them (the network's training run makes
-them), as ``tests/test_sceneopt_demo.py`` is.
+``--help`` (``tests/test_sceneopt_cli_view.py`` covers the viewer).
 """
 
 from __future__ import annotations
@@ -22,26 +20,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 BIN = Path(sys.executable).parent
-CHECKPOINTS = ROOT / "eprogdr" / "checkpoints"
 
 #: Pages whose bash blocks another test runs (with what it changes, and why).
 ELSEWHERE = {
     "training.md": "tests/test_docs_training.py (tiny configurations in place of the real ones)",
 }
 #: Pages not yet runnable as written, each with what is missing (an entry here is a to-do).
-NOT_YET = {
-    "detector.md": "in progress in the detector work: its block names DATA and trains for hours; "
-    "make it concrete (small sizes) or a console block, then drop this entry",
-}
+NOT_YET: dict[str, str] = {}
 
 _BLOCK = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
 # A word in capitals (DIR, DATA, OUT, IMAGES, CKPT) is a placeholder; NAME=value is an environment variable.
 _PLACEHOLDER = re.compile(r"(?<![\w$/.-])[A-Z][A-Z0-9_]{2,}\b(?!=)")
-# Which shipped checkpoint a command line names with "demo".
-_DEMO = {
-    "demo_estimator.pt": re.compile(r"--estimator demo\b|eprogdr predict .*--checkpoint demo\b"),
-    "demo_detector.pt": re.compile(r"--detector demo\b|eprogdr detect .*--checkpoint demo\b"),
-}
 # The shell function stands in for `sceneopt view`, which would open a window.
 _PREAMBLE = """set -euo pipefail
 sceneopt() { if [ "${1:-}" = view ]; then command sceneopt "$@" --help; else command sceneopt "$@"; fi; }
@@ -84,10 +73,6 @@ def test_bash_blocks_are_concrete(page):
 @pytest.mark.parametrize("page", RUN_HERE)
 def test_bash_blocks_run_as_written(page, tmp_path):
     script = "\n".join(bash_blocks(page))
-    one_line = script.replace("\\\n", " ")
-    missing = [n for n, used in _DEMO.items() if used.search(one_line) and not (CHECKPOINTS / n).is_file()]
-    if missing:
-        pytest.skip(f"{page} uses the demo checkpoints; eprogdr/checkpoints/ lacks {missing}")
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", "OMP_NUM_THREADS": "1"}
     r = subprocess.run(
         ["bash", "-c", _PREAMBLE + script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900

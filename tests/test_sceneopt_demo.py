@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import pytest
 from rerun.chunk import RrdReader
 from typer.testing import CliRunner
 
@@ -17,7 +16,6 @@ from eprogdr.bop.dataset import BopDataset
 from sceneopt.cli import app
 
 runner = CliRunner()
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "eprogdr" / "checkpoints"
 
 
 def _flat(r) -> str:
@@ -65,16 +63,11 @@ def test_demo_with_tiny_checkpoints(tiny_checkpoints, tmp_path):
 def test_demo_refuses_a_folder_it_did_not_write(tmp_path):
     (tmp_path / "mine.txt").write_text("keep me")
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--detector", "gt"])
-    # Either the demo checkpoint is missing (not shipped yet) or the folder is refused; never replaced.
-    assert r.exit_code == 2
-    assert "not a demo's" in _flat(r) or "demo estimator checkpoint is not in this installation" in _flat(r)
+    # the folder is refused, never replaced
+    assert r.exit_code == 2 and "not a demo's" in _flat(r)
     assert (tmp_path / "mine.txt").read_text() == "keep me"
 
 
-@pytest.mark.skipif(
-    not (CHECKPOINTS / "demo_estimator.pt").is_file() or not (CHECKPOINTS / "demo_detector.pt").is_file(),
-    reason="the demo checkpoints are not installed",
-)
 def test_the_shipped_demo(tmp_path):
     t0 = time.perf_counter()
     r = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo")])

@@ -219,12 +219,16 @@ def posterior_mode(
 
     Arguments as :func:`sample_posterior`; degenerate RoIs are flagged, not raised.
     """
-    x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
+    return _solve_mode(*_working_inputs(x3d, x2d, w2d, K, bounds, n_train_points), options, candidates)
+
+
+def _solve_mode(x3d, x2d, w2d, K, bounds, options: DistributionOptions, candidates) -> PnPSolution:
     return solve_pnp(x3d, x2d, w2d, K, options=dataclasses.replace(options.solver, on_degenerate="flag"),
                      bounds=bounds, candidates=candidates)
 
 
 def _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points):
+    """The inputs as solved and sampled: checked, at least float32, w2D corrected for N_train."""
     check_inputs(x3d, x2d, w2d, K)
     # Half-precision inputs (a mixed-precision network) are solved and sampled in float32 at least:
     # a float16 covariance or mode is too coarse to stay positive definite.
@@ -256,14 +260,12 @@ def sample_posterior(
     depth_prior: a measured depth per RoI (module docstring), or None.
     Invalid RoIs are flagged in ``valid``/``reasons``; their numbers are finite but meaningless.
     """
-    check_inputs(x3d, x2d, w2d, K)
+    x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
     num_samples = _check_sample_memory(num_samples, x3d.shape[0], options.amis, x3d.device)
     if depth_prior is not None and depth_prior.z.shape[0] != x3d.shape[0]:
         raise InputError(f"expected one depth per RoI ({x3d.shape[0]}), got {depth_prior.z.shape[0]}",
                          field="depth_prior")
-    sol = posterior_mode(x3d, x2d, w2d, K, n_train_points=n_train_points, options=options, bounds=bounds,
-                         candidates=candidates)
-    x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
+    sol = _solve_mode(x3d, x2d, w2d, K, bounds, options, candidates)
     amis_opts = dataclasses.replace(options.amis, num_samples=int(num_samples))
     dt = options.solver.compute_dtype or x3d.dtype
     lm = options.solver.lm
