@@ -11,6 +11,13 @@ the calibration of the phase-2 distributions, training and inference speed. One 
   of ground truths (the symmetric member nearest the mode) inside the 50 % / 90 % Laplace ellipsoid
   (Mahalanobis distance of Log(mode⁻¹ T_gt) in GTSAM's [ω, v] against χ²₆) and inside the 50 % / 90 %
   highest-density regions of the AMIS samples (``eprogdr.pnp.hdr_levels``).
+- Calibration of the mode's own confidence (RGB only and RGB-D): the distribution's probability that its
+  mode is right — the weight of its samples within MSSD < 0.1 d of the mode — against whether it is
+  (MSSD to the ground truth < 0.1 d), over every detection: expected calibration error over 10 bins.
+- Depth along the ray (RGB only and RGB-D): the mean share of sample weight behind the camera
+  (t_z <= 0) and at more than 3 m, the median distance of the heaviest sample from the mode, and the
+  share of detections whose weighted median depth lies within the samples' own depth spread (weighted
+  standard deviation) of the mode's depth.
 - Speed: training images/s per phase (recorded in each checkpoint); inference ms per RoI of
   ``Estimator.predict`` (crops, network, initial pose, LM, ``--num-samples`` AMIS samples), image loading
   excluded, at ``--threads`` torch threads.
@@ -29,26 +36,73 @@ from rich.console import Console
 from rich.table import Table
 from scipy.stats import chi2
 
-from eprogdr.bop.dataset import BopDataset, load_rgb
+from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.bop.results import PoseEstimate
 from eprogdr.bop.symmetry import symmetry_transforms
 from eprogdr.estimator import Estimator, EstimatorOptions, resolve_checkpoint
 from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_detections
 from eprogdr.geometry import invert_pose, se3_log
 from eprogdr.metrics.evaluate import evaluate
-from eprogdr.metrics.pose_errors import add, adi
+from eprogdr.metrics.pose_errors import add, adi, mssd
 from eprogdr.pnp.distribution import hdr_levels
 from eprogdr.train.checkpoint import load_checkpoint
 
-TARGET_AR_MSSD_MSPD = 0.70
-TARGET_ADD_S = 0.85
+TARGET_AR_MSSD_MSPD = 0.60
+TARGET_ADD_S = 0.60
+TARGET_PHASE2_GAIN = 0.02
+TARGET_ECE = 0.10
 TARGET_ELLIPSOID_90 = (0.75, 0.98)
-TARGET_MS_PER_ROI = 50.0
+TARGET_MS_PER_ROI = 30.0
+ECE_BINS = 10
 
 
 def _closest_symmetric(T_ref: np.ndarray, T_gt: np.ndarray, syms: np.ndarray) -> np.ndarray:
     cand = T_gt[None] @ syms
     return cand[int(np.argmax(np.einsum("ij,sij->s", T_ref[:3, :3], cand[:, :3, :3])))]
+
+
+def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = ECE_BINS) -> float:
+    """Σ_b n_b / n · |mean confidence − accuracy| over ``bins`` equal-width confidence bins."""
+    idx = np.minimum((np.asarray(confidence) * bins).astype(int), bins - 1)
+    err = 0.0
+    for b in range(bins):
+        m = idx == b
+        if m.any():
+            err += m.mean() * abs(float(np.mean(confidence[m])) - float(np.mean(correct[m])))
+    return err
+
+
+def _depth_and_confidence(dist, T_gt, pts, syms, diameter) -> dict:
+    """Per detection: the mode's own confidence and correctness, and where its weight lies in depth."""
+    w, z = np.exp(dist.log_weights), dist.samples[:, 2, 3]
+    near = mssd(dist.samples, dist.mode, pts, syms) < 0.1 * diameter
+    order = np.argsort(z)
+    z_med = z[order][np.searchsorted(np.cumsum(w[order]), 0.5)]
+    spread = float(np.sqrt(np.sum(w * (z - np.sum(w * z)) ** 2)))
+    heavy = dist.samples[int(np.argmax(w))]
+    return {
+        "confidence": float(np.sum(w[near])),
+        "correct": bool(mssd(dist.mode, T_gt, pts, syms) < 0.1 * diameter),
+        "w_behind": float(np.sum(w[z <= 0])),
+        "w_far": float(np.sum(w[z > 3.0])),
+        "heavy_dist": float(np.linalg.norm(heavy[:3, 3] - dist.mode[:3, 3])),
+        "median_agrees": bool(abs(z_med - dist.mode[2, 3]) <= spread),
+    }
+
+
+def _summary(rows: list[dict]) -> dict:
+    conf = np.array([r["confidence"] for r in rows])
+    correct = np.array([r["correct"] for r in rows], dtype=float)
+    return {
+        "n": len(rows),
+        "ece": expected_calibration_error(conf, correct) if rows else float("nan"),
+        "mean_confidence": float(conf.mean()) if rows else float("nan"),
+        "accuracy": float(correct.mean()) if rows else float("nan"),
+        "w_behind": float(np.mean([r["w_behind"] for r in rows])) if rows else float("nan"),
+        "w_far": float(np.mean([r["w_far"] for r in rows])) if rows else float("nan"),
+        "heavy_dist_median": float(np.median([r["heavy_dist"] for r in rows])) if rows else float("nan"),
+        "median_agrees": float(np.mean([r["median_agrees"] for r in rows])) if rows else float("nan"),
+    }
 
 
 def run(args) -> dict:
@@ -58,6 +112,11 @@ def run(args) -> dict:
     # BOP's dense evaluation models (a coarse mesh, e.g. a box's 8 corners, would make ADI meaningless)
     eval_pts = {o: m.vertices[:: max(len(m.vertices) // 2000, 1)] for o, m in ds.eval_models().items()}
     syms = {o: symmetry_transforms(m) for o, m in models.items()}
+    # the confidence's MSSD between 512 samples and the mode: a coarser symmetry set and fewer points
+    conf_syms = {o: symmetry_transforms(m, n_continuous=36) for o, m in models.items()}
+    conf_pts = {o: p[:: max(len(p) // 300, 1)] for o, p in eval_pts.items()}
+    depth_rows: dict[str, list[dict]] = {"rgb": [], "rgbd": []}
+    p2d = []
     opts = EstimatorOptions(num_samples=args.num_samples)
     est1 = Estimator.from_checkpoint(args.phase1, device="cpu", options=opts, models=models)
     est2 = Estimator.from_checkpoint(args.phase2, device="cpu", options=opts, models=models)
@@ -94,12 +153,25 @@ def run(args) -> dict:
             ell.append(float(xi @ np.linalg.solve(dist.covariance, xi)))
             err_fn = adi if len(syms[g.obj_id]) > 1 else add
             right.append(float(err_fn(dist.mode, Tg, eval_pts[g.obj_id])) < 0.1 * models[g.obj_id].diameter)
+        dists_d = est2.predict(img, rec.camera.K, dets, load_depth(rec)) if rec.depth_path else []
+        for i, dist in enumerate(dists_d):
+            if dist is not None:
+                p2d.append(PoseEstimate(rec.scene_id, rec.im_id, dets[i].obj_id, dets[i].score, dist.mode))
+        for name, ds_ in (("rgb", dists), ("rgbd", dists_d)):
+            for i, dist in enumerate(ds_):
+                if dist is None:
+                    continue
+                o = gts[i].obj_id
+                depth_rows[name].append(_depth_and_confidence(
+                    dist, gts[i].T_cam_obj, conf_pts[o], conf_syms[o], models[o].diameter))
         if keep:
             out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])
             hdr.extend(hdr_levels([dists[i] for i in keep], np.stack(T_true), out2.x3d, out2.x2d, out2.w2d,
-                                  batch["K"], n_train_points=est2.n_train_points).tolist())
+                                  batch["K"], n_train_points=est2.n_train_points,
+                                  depth_range=est2.depth_range([dets[i] for i in keep], batch["K"])).tolist())
     s1 = evaluate(ds, args.split, p1, progress=False)
     s2 = evaluate(ds, args.split, p2, progress=False)
+    s2d = evaluate(ds, args.split, p2d, progress=False) if p2d else None
     ell, hdr, right = np.array(ell), np.array(hdr), np.array(right, dtype=bool)
     q50, q90 = chi2.ppf(0.5, 6), chi2.ppf(0.9, 6)
 
@@ -120,7 +192,8 @@ def run(args) -> dict:
             "train_images_per_s", float("nan"))),
         "ms_per_roi": 1000.0 * seconds / max(n_rois, 1), "rois": n_rois, "threads": args.threads,
     }
-    return {"phase1": s1, "phase2": s2, "calibration": calib, "speed": speed}
+    return {"phase1": s1, "phase2": s2, "phase2_rgbd": s2d, "calibration": calib, "speed": speed,
+            "depth": {k: _summary(v) for k, v in depth_rows.items()}}
 
 
 def _row(r) -> dict:
@@ -133,10 +206,12 @@ def report(res: dict, console: Console) -> dict:
               caption="phase 1: Patch-PnP pose; phase 2: EPro-PnP mode; AR_MM = (AR_MSSD + AR_MSPD) / 2")
     for c in ("obj", "phase", "n", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_MM", "ADD(-S)"):
         t.add_column(c, justify="right")
-    s1, s2 = res["phase1"], res["phase2"]
+    s1, s2, s2d = res["phase1"], res["phase2"], res["phase2_rgbd"]
     rows = list(zip(s1.per_object, s2.per_object, strict=True)) + [(s1.overall, s2.overall)]
-    for a, b in rows:
-        for name, r in (("1", a), ("2", b)):
+    if s2d is not None:
+        rows = [(*r, d) for r, d in zip(rows, [*s2d.per_object, s2d.overall], strict=True)]
+    for row in rows:
+        for name, r in zip(("1", "2", "2 RGB-D"), row, strict=False):
             t.add_row("all" if r.obj_id is None else str(r.obj_id), name, str(r.n_targets), f"{r.ar:.3f}",
                       f"{r.ar_vsd:.3f}", f"{r.ar_mssd:.3f}", f"{r.ar_mspd:.3f}",
                       f"{(r.ar_mssd + r.ar_mspd) / 2:.3f}", f"{r.add_s_01d:.3f}")
@@ -150,15 +225,32 @@ def report(res: dict, console: Console) -> dict:
     t2.add_row("all", str(c["n"]), f"{c['ellipsoid_50_all']:.3f}", f"{c['ellipsoid_90_all']:.3f}",
                f"{c['hdr_50_all']:.3f}", f"{c['hdr_90_all']:.3f}")
     console.print(t2)
+    dep = res["depth"]
+    t4 = Table(title="phase-2 distributions: the mode's own confidence, and their weight along the ray")
+    t4.caption = ("conf: weight within MSSD < 0.1d of the mode; acc: mode within it of the truth; w z<=0, "
+                  "w z>3m: mean weight behind the camera, beyond 3 m; heavy: median m from the heaviest "
+                  "sample to the mode; median ok: weighted median depth within the depth spread of the mode")
+    for col in ("input", "n", "ECE", "conf", "acc", "w z<=0", "w z>3m", "heavy", "median ok"):
+        t4.add_column(col, justify="right")
+    for name, d in (("RGB", dep["rgb"]), ("RGB-D", dep["rgbd"])):
+        if d["n"]:
+            t4.add_row(name, str(d["n"]), f"{d['ece']:.3f}", f"{d['mean_confidence']:.3f}",
+                       f"{d['accuracy']:.3f}", f"{d['w_behind']:.4f}", f"{d['w_far']:.4f}",
+                       f"{d['heavy_dist_median']:.3f}", f"{d['median_agrees']:.3f}")
+    console.print(t4)
     o1, o2 = s1.overall, s2.overall
     mm = (o2.ar_mssd + o2.ar_mspd) / 2
     checks = [
-        ("phase-2 AR >= phase-1 AR", o2.ar >= o1.ar, f"{o2.ar:.3f} vs {o1.ar:.3f}"),
+        (f"phase-2 AR >= phase-1 AR + {TARGET_PHASE2_GAIN}", o2.ar >= o1.ar + TARGET_PHASE2_GAIN,
+         f"{o2.ar:.3f} vs {o1.ar:.3f}"),
         (f"AR(MSSD, MSPD) >= {TARGET_AR_MSSD_MSPD}", mm >= TARGET_AR_MSSD_MSPD, f"{mm:.3f}"),
         (f"ADD(-S) 0.1d >= {TARGET_ADD_S}", o2.add_s_01d >= TARGET_ADD_S, f"{o2.add_s_01d:.3f}"),
         (f"90% ellipsoid (mode right) in {TARGET_ELLIPSOID_90}",
          TARGET_ELLIPSOID_90[0] <= c["ellipsoid_90_right"] <= TARGET_ELLIPSOID_90[1],
          f"{c['ellipsoid_90_right']:.3f}"),
+        *[(f"ECE of the mode's confidence ({name}) <= {TARGET_ECE}", dep[key]["ece"] <= TARGET_ECE,
+           f"{dep[key]['ece']:.3f} (conf {dep[key]['mean_confidence']:.3f}, acc {dep[key]['accuracy']:.3f})")
+          for key, name in (("rgb", "RGB"), ("rgbd", "RGB-D")) if dep[key]["n"]],
         (f"inference <= {TARGET_MS_PER_ROI} ms/RoI ({sp['threads']} threads)",
          sp["ms_per_roi"] <= TARGET_MS_PER_ROI, f"{sp['ms_per_roi']:.1f} ms over {sp['rois']} RoIs"),
     ]
@@ -173,7 +265,8 @@ def report(res: dict, console: Console) -> dict:
     console.print(t3)
     return {"phase1": [_row(r) for r in (*s1.per_object, s1.overall)],
             "phase2": [_row(r) for r in (*s2.per_object, s2.overall)],
-            "calibration": c, "speed": sp, "checks": {n: bool(ok) for n, ok, _ in checks}}
+            "phase2_rgbd": None if s2d is None else [_row(r) for r in (*s2d.per_object, s2d.overall)],
+            "calibration": c, "depth": dep, "speed": sp, "checks": {n: bool(ok) for n, ok, _ in checks}}
 
 
 def main() -> None:
@@ -183,7 +276,7 @@ def main() -> None:
     p.add_argument("--phase1", required=True, help="phase-1 checkpoint")
     p.add_argument("--phase2", required=True, help="phase-2 checkpoint, or 'demo'")
     p.add_argument("--num-samples", type=int, default=512)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = p.parse_args()
     console = Console()

@@ -29,7 +29,6 @@ _err = Console(stderr=True)
 _out = Console()
 
 
-
 def _scene_ids(text: str | None) -> list[int] | None:
     if text is None:
         return None
@@ -75,8 +74,8 @@ def optimize(
     min_views: int = typer.Option(
         2,
         "--min-views",
-        help="Support policy: keep objects seen in at least this many views (fewer if the view group "
-        "has fewer views); 1 keeps every object.",
+        help="Support policy: fuse an object where at least this many views support it (elsewhere "
+        "each view keeps its own estimate); 1 fuses every object.",
     ),
     overwrite: bool = typer.Option(
         False, "--overwrite", help="Replace the outputs (or unfinished scenes) of another run in --out."

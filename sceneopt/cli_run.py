@@ -119,7 +119,9 @@ def run_command(
     out: Path = typer.Option(..., "--out", help="Output folder (written as one unit)."),
     cameras: str = typer.Option("auto", "--cameras", help="known | unknown | auto (known when all posed)"),
     method: str = typer.Option("max-sum", "--method", help="max-sum | max | hybrid | robust-gaussian"),
-    min_views: int = typer.Option(2, "--min-views", help="Keep objects seen in at least this many views."),
+    min_views: int = typer.Option(
+        2, "--min-views", help="Fuse objects that at least this many views support."
+    ),
     min_score: float = typer.Option(
         0.0, "--min-score", help="Estimate only detections scoring at least this."
     ),

@@ -6,7 +6,11 @@
 2. ``build_problems`` (``sceneopt.frontend.problems``) validates them and builds every scene's
    problem once;
 3. ``optimize_scenes`` solves each problem (``sceneopt.graph.solver``), re-associates
-   (``sceneopt.frontend.reassociation``) and solves again when associations changed.
+   (``sceneopt.frontend.reassociation``) and solves again when associations changed, then tests
+   every detection against its fused object (``sceneopt.frontend.agreement``): a view keeps the
+   fused pose only where its own distribution finds it plausible. Before that, with unknown
+   cameras, a view whose camera the solve did not place with consistent support leaves its group
+   (``sceneopt.frontend.placement``) and keeps its single-view estimates.
 """
 
 from __future__ import annotations
@@ -19,10 +23,12 @@ from typing import Any
 
 from eprogdr.distribution import DetectionDistribution
 from eprogdr.sources import DistributionSource
+from sceneopt.frontend.agreement import apply_support_policy
 from sceneopt.frontend.options import CAMERA_MODES, PipelineOptions
+from sceneopt.frontend.placement import detach_views, unplaced_views
 from sceneopt.frontend.problems import CameraPrior, SceneReport, build_problems, object_geometry
 from sceneopt.frontend.reassociation import detection_mahalanobis, reassociate
-from sceneopt.frontend.support import SupportPolicy, apply_support_policy
+from sceneopt.frontend.support import SupportPolicy
 from sceneopt.frontend.validation import DatasetLike, validate_detections
 from sceneopt.methods import Method, check_method
 from sceneopt.problem import SceneProblem
@@ -74,6 +80,16 @@ class SolvedScene:
     seconds: float
 
 
+def _groups_fields(problem: SceneProblem) -> dict[str, tuple]:
+    """The report's view-group fields of a problem whose groups changed after the front-end."""
+    prior = {v.view_id for v in problem.views if v.T_world_cam_prior is not None}
+    return {
+        "view_groups": problem.view_groups,
+        "free_gauge": tuple(not any(v in prior for v in g) for g in problem.view_groups),
+        "gauge_views": tuple(g[0] for g in problem.view_groups),
+    }
+
+
 def optimize_scenes(
     problems: Sequence[SceneProblem],
     reports: Sequence[SceneReport],
@@ -82,8 +98,10 @@ def optimize_scenes(
     options: PipelineOptions | None = None,
     progress: Callable[[SolvedScene], None] | None = None,
 ) -> list[SolvedScene]:
-    """Solve every problem, re-associate, solve again when associations changed, then keep the
-    objects that ``options.support`` accepts (the others are listed in the report and the notes).
+    """Solve every problem, re-associate, solve again when associations changed, then apply the
+    support policy ``options.support``: each detection is tested against its fused object; objects
+    that too few views support are not fused (their views keep their own estimates; listed in the
+    report and the notes), dissenting views of fused objects keep their own estimates.
 
     ``progress`` is called after each scene. The estimates list skipped views from the reports.
     """
@@ -104,15 +122,38 @@ def optimize_scenes(
                     break
                 problem, detached, attached = new, detached + d, attached + a
                 estimate = solve_scene(problem, method=method, options=solver_options)
+        # The floor for unknown cameras: a view the solve did not place with consistent support
+        # leaves its group and keeps its single-view rows. Each round detaches at least one view.
+        unplaced: tuple[int, ...] = ()
+        for _ in range(len(problem.views)):
+            views = unplaced_views(problem, estimate, options.ransac)
+            if not views:
+                break
+            unplaced += views
+            problem = detach_views(problem, estimate, views)
+            estimate = solve_scene(problem, method=method, options=solver_options)
+        if unplaced:
+            estimate = dataclasses.replace(
+                estimate,
+                notes=estimate.notes
+                + tuple(
+                    f"view {v}: fewer than {options.ransac.min_inliers} of its detections agree with the "
+                    "objects fused from the other views; not fused, it keeps its single-view estimates"
+                    for v in sorted(unplaced)
+                ),
+            )
         estimate = dataclasses.replace(estimate, skipped_views=report.skipped_views)
-        estimate, dropped = apply_support_policy(estimate, options.support)
+        estimate, unfused, dissents = apply_support_policy(problem, estimate, options.support)
         report = dataclasses.replace(
             report,
             n_objects=len(problem.objects),
             detached=detached,
             attached=attached,
-            kept=len(estimate.objects),
-            dropped=dropped,
+            fused=len(estimate.objects) - len(unfused),
+            unfused=unfused,
+            dissents=dissents,
+            unplaced=tuple(sorted(unplaced)),
+            **_groups_fields(problem) if unplaced else {},
         )
         solved = SolvedScene(problem, estimate, report, report.build_seconds + time.perf_counter() - t0)
         out.append(solved)

@@ -55,6 +55,14 @@ class SceneDetection:
     outlier_covariance: np.ndarray
     distribution: PoseDistribution | None = None
 
+    @property
+    def own_estimate(self) -> np.ndarray:
+        """(4, 4) the detection's single-view estimate: its distribution's mode (the top component
+        when no distribution is kept)."""
+        if self.distribution is not None:
+            return np.asarray(self.distribution.mode, dtype=np.float64)
+        return np.asarray(self.components[0].T_cam_obj, dtype=np.float64)
+
     def __post_init__(self) -> None:
         if not self.components:
             raise InputError(

@@ -71,8 +71,9 @@ class RunOptions:
     cameras: ``"known"`` (every image's ``T_world_cam``, fixed, or a prior where the image gives an
     uncertainty), ``"unknown"`` (RANSAC between views; images with a pose *and* an uncertainty become
     camera priors) or ``"auto"`` (known when every image gives ``T_world_cam``). method: the mixture
-    factor (``max-sum``, ``max``, ``hybrid``, ``robust-gaussian``). min_views: support policy (objects
-    seen in fewer views are dropped; 1 keeps all). min_score: detections below it are not estimated.
+    factor (``max-sum``, ``max``, ``hybrid``, ``robust-gaussian``). min_views: support policy (an object
+    is fused where at least this many views support it; elsewhere each view keeps its own estimate).
+    min_score: detections below it are not estimated.
     num_samples: pose samples per detection (None: the estimator's default). use_depth: refine with
     the depth images where there are some. rrd: write ``scene.rrd``. viz_samples: samples drawn per
     detection in the recording. device: torch device (None: CUDA when available).
@@ -741,13 +742,13 @@ def run(
     if not dists:
         notes.append("no detection gave a pose distribution: the scene is empty")
     for s in solved:
-        kept, dropped = len(s.estimate.objects), len(s.report.dropped)
-        if dropped >= 3 and dropped > kept:
+        n_fused, n_unfused = s.report.fused, len(s.report.unfused)
+        if n_unfused >= 3 and n_unfused > n_fused:
             notes.append(
-                f"scene {s.problem.scene_id}: {dropped} of {kept + dropped} fused objects were seen in one "
-                f"view only and dropped (--min-views {options.min_views}): the views' distributions rarely "
-                "agree (broad or wrong samples from the estimator, or views that share few objects); "
-                "--min-views 1 keeps them"
+                f"scene {s.problem.scene_id}: {n_unfused} of {n_fused + n_unfused} objects are not fused: "
+                f"fewer than {options.min_views} views (--min-views) support them, so every view keeps its "
+                "own estimate (the views' distributions rarely agree: broad or wrong estimates, or views "
+                "that share few objects)"
             )
 
     # write

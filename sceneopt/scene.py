@@ -12,17 +12,36 @@ class DetectionSupport:
     """A detection supporting an object, with the posterior of each of its components at the
     solution (same order as ``SceneDetection.components``; the last entry is the outlier component).
     ``selected_component``: the component the solver used (max-sum/max: the active k* at the
-    solution; hybrid: the discrete MAP mode; robust-gaussian: the top component); -1 if unknown."""
+    solution; hybrid: the discrete MAP mode; robust-gaussian: the top component); -1 if unknown.
+
+    After the support policy (``sceneopt.frontend.agreement``): ``supports`` says whether the fused
+    pose, mapped into this view, is plausible under the detection's own distribution;
+    ``agreement`` is that test's squared Mahalanobis distance (None: not tested); ``own_score`` is
+    the score of the detection's own single-view row where this view keeps its own estimate (a
+    dissenting view of a fused object, or any view of an object that is not fused), None where the
+    view reports the fused pose."""
 
     detection_index: int
     view_id: int
     component_posteriors: tuple[float, ...]
     selected_component: int = -1
+    supports: bool = True
+    agreement: float | None = None
+    own_score: float | None = None
+
+    @property
+    def keeps_own(self) -> bool:
+        """This view reports the detection's own single-view estimate, not the fused pose."""
+        return self.own_score is not None
 
 
 @dataclass(frozen=True, eq=False)
 class ObjectEstimate:
-    """T_world_obj: (4, 4); covariance: (6, 6) from gtsam.Marginals (None if not computable)."""
+    """T_world_obj: (4, 4); covariance: (6, 6) from gtsam.Marginals (None if not computable).
+
+    fused: the support policy reports this pose (in the views that support it and in the views of
+    its group that did not detect it); False: fewer views than the policy needs support it, and
+    every detection keeps its own single-view estimate (``DetectionSupport.own_score``)."""
 
     object_index: int
     obj_id: int
@@ -31,6 +50,17 @@ class ObjectEstimate:
     score: float
     support: tuple[DetectionSupport, ...]
     view_group: int = 0
+    fused: bool = True
+
+    @property
+    def supporting_views(self) -> tuple[int, ...]:
+        """Views whose detection finds the fused pose plausible (sorted)."""
+        return tuple(sorted({s.view_id for s in self.support if s.supports}))
+
+    @property
+    def dissenting_views(self) -> tuple[int, ...]:
+        """Views whose detection does not (sorted)."""
+        return tuple(sorted({s.view_id for s in self.support if not s.supports}))
 
 
 @dataclass(frozen=True, eq=False)

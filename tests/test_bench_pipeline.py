@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -32,12 +33,21 @@ def test_bench_pipeline_runs(tiny_multiview_dataset, tiny_checkpoints, tiny_trai
     ]
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "bench/pipeline.py: the whole job on held-out scenes" in r.stdout
+    assert "bench/pipeline.py: single view vs fused on held-out scenes" in r.stdout
     for line in (
-        "target gt boxes, known cameras",
-        "target detector boxes, unknown cameras",
+        "target gt boxes, depth on, known cameras",
+        "target detector boxes, depth off, unknown cameras",
+        "target whole job, detector boxes, depth on, known cameras",
         "target detector recall@IoU0.5",
-        "target gt boxes: 5-view scene",
+        "target unknown cameras: worst scene",
     ):
         assert line in r.stdout
+    rows = json.loads((tmp_path / "bench.json").read_text())
+    cells = {(b, d) for b in ("gt", "detector") for d in ("on", "off")}
+    assert {(x["boxes"], x["depth"]) for x in rows} == cells
+    for x in rows:
+        for key in ("single", "fused known", "fused unknown"):
+            assert all(0.0 <= v <= 1.0 for v in x[key]), (key, x[key])
+        n, total = x["fused detections known"]
+        assert 0 <= n <= total
     assert (tmp_path / "bench.json").is_file()

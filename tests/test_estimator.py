@@ -170,11 +170,33 @@ def test_with_depth_the_samples_are_conditioned_on_it_not_moved_with_the_mode(es
         w, z = np.exp(d.log_weights), d.samples[:, 2, 3]
         return float(np.sqrt(np.sum(w * (z - np.sum(w * z)) ** 2)))
 
-    for a, b in pairs:
-        # image and depth together are at least as sure of the depth as the image alone (up to the
-        # sampling noise of 32 samples), and never spread over metres
-        assert depth_sd(b) <= 1.5 * depth_sd(a) + 1e-3 and depth_sd(b) < 0.1
+    for _, b in pairs:
+        # image and depth together never spread over metres (the image alone is bounded by its box's
+        # depth range only; with 32 samples its weighted spread can also collapse onto one sample)
+        assert depth_sd(b) < 0.1
         assert b.cost_at_mode >= 0 and np.isfinite(b.log_density).any()
+
+
+def test_without_depth_the_samples_stay_in_front_of_the_camera_and_agree_with_the_mode(estimator, dataset):
+    # the tiny checkpoint is a network that barely sees: the case whose flat-prior samples ran to metres
+    rec, rgb, dets = _image(dataset)
+    dists = estimator.predict(rgb, rec.camera.K, dets)
+    rng = estimator.depth_range(dets, torch.tensor(rec.camera.K)[None].expand(len(dets), 3, 3))
+    checked = 0
+    for i, d in enumerate(dists):
+        if d is None:
+            continue
+        w, z = np.exp(d.log_weights), d.samples[:, 2, 3]
+        lo, hi = float(rng.z_min[i]), float(rng.z_max[i])
+        assert np.sum(w[(z < lo) | (z > hi)]) == 0.0 and lo > 0
+        assert lo <= d.mode[2, 3] <= hi
+        order = np.argsort(z)
+        cdf = np.cumsum(w[order])
+        q05, q50 = z[order][np.searchsorted(cdf, 0.05)], z[order][np.searchsorted(cdf, 0.5)]
+        q95 = z[order][min(np.searchsorted(cdf, 0.95), len(z) - 1)]
+        assert q05 <= d.mode[2, 3] <= q95 or abs(d.mode[2, 3] - q50) < 0.1 * hi
+        checked += 1
+    assert checked
 
 
 def test_predict_writes_a_file_that_sceneopt_optimize_takes(

@@ -16,7 +16,9 @@ from eprogdr.geometry import invert_pose, se3_log, so3_exp
 from eprogdr.pnp.distribution import (
     LOG_HAAR_MASS,
     DepthPrior,
+    DepthRange,
     DistributionOptions,
+    box_depth_range,
     hdr_level,
     hdr_levels,
     log_density_at,
@@ -277,3 +279,73 @@ def test_a_depth_prior_of_the_wrong_shape_is_refused():
         DepthPrior(torch.zeros(2), torch.tensor([1.0, 0.0]))
     with pytest.raises(InputError, match="depth_prior: expected one depth per RoI \\(2\\), got 1"):
         pose_distribution(x3d, x2d, w2d, K, 16, depth_prior=DepthPrior(torch.ones(1), torch.ones(1)))
+
+
+# ----------------------------------------------------------------------------------------- depth prior
+
+
+def test_the_box_depth_range_holds_every_rendered_pose_of_every_demo_object():
+    from scipy.spatial.transform import Rotation
+
+    from eprogdr.render import RenderInstance, render_scene
+    from eprogdr.synth.objects import demo_objects
+
+    K = np.array([[572.4, 0, 320], [0, 573.6, 240], [0, 0, 1.0]])
+    rng = np.random.default_rng(3)
+    ratios = []
+    for obj in demo_objects():
+        for _ in range(6):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+            T[:3, 3] = [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(0.3, 2.0)]
+            render = render_scene([RenderInstance(obj.mesh, T, 0)], K, 640, 480, amodal=False)
+            hit = render.instance_index >= 0
+            ys, xs = np.nonzero(hit)
+            w, h = xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
+            for scale in (0.5, 1.0, 2.0):  # a loose box, the box, a box cut by occlusion
+                r = box_depth_range(torch.tensor([[w / scale, h / scale]]), torch.tensor(K)[None],
+                                    torch.tensor(obj.bbox_size)[None])
+                assert float(r.z_min[0]) <= T[2, 3] <= float(r.z_max[0]), (obj.obj_id, scale)
+                ratios.append(float(r.z_max[0] / r.z_min[0]))
+    # a prior, not a measurement: loose, but a bounded factor of depth
+    assert max(ratios) < 100
+
+
+def test_with_the_depth_range_no_weight_runs_off_along_the_ray():
+    # weights of a network that is unsure of every point: far along the ray the cost rises by less than
+    # a unit while the volume grows as z², the case that sent a flat prior's samples tens of metres away
+    x3d, x2d, w2d, K, y = make_problem(3, 64, sigma=2.0, seed=5)
+    gen = torch.Generator().manual_seed(0)
+    flat = sample_posterior(x3d, x2d, w2d * 0.05, K, 512, generator=gen)
+    extents = torch.full((3, 3), 0.1, dtype=F64)
+    box = torch.full((3, 2), 0.1 * float(K[0, 0, 0]) / 0.65, dtype=F64)
+    rng = box_depth_range(box, K, extents)
+    post = sample_posterior(x3d, x2d, w2d * 0.05, K, 512, generator=gen, depth_range=rng)
+    w_flat, w = flat.log_weights.exp(), post.log_weights.exp()
+    z_flat, z = flat.samples[..., 2], post.samples[..., 2]
+    assert float((w_flat * (z_flat > float(rng.z_max.max()))).sum(0).max()) > 0.5  # the failure, reproduced
+    inside = (z >= rng.z_min) & (z <= rng.z_max)
+    assert float((w * ~inside).sum()) == 0.0 and bool(torch.isfinite(post.log_density[inside]).all())
+    assert bool(torch.isinf(post.log_density[~inside]).all())
+    assert bool(((post.y_mode[:, 2] >= rng.z_min) & (post.y_mode[:, 2] <= rng.z_max)).all())
+
+
+def test_the_depth_range_is_a_proper_prior():
+    r = DepthRange(torch.tensor([0.5]), torch.tensor([2.0]))
+    y = torch.zeros(4, 1, 7, dtype=F64)
+    y[..., 2] = torch.tensor([0.4, 0.5, 1.0, 2.5])[:, None]
+    cost = r.cost(y)[:, 0]
+    assert math.isinf(cost[0]) and math.isinf(cost[3])
+    torch.testing.assert_close(cost[1:3], 3 * torch.log(torch.tensor([0.5, 1.0], dtype=F64)))
+    # the density ∝ z⁻³ on the frustum of a box (area ∝ z²) integrates to a finite mass: uniform in log z
+    mass, _ = integrate.quad(lambda z: z**2 * z**-3, 0.5, 2.0)
+    assert mass == pytest.approx(math.log(4.0))
+    y0 = torch.tensor([[0.1, 0.0, 4.0, 1, 0, 0, 0]], dtype=F64)
+    torch.testing.assert_close(r.clamp(y0)[0, :3], torch.tensor([0.05, 0.0, 2.0], dtype=F64))
+    with pytest.raises(InputError, match="depth_range"):
+        DepthRange(torch.tensor([1.0]), torch.tensor([0.5]))
+    with pytest.raises(InputError, match="depth_range"):
+        DepthRange(torch.tensor([0.0]), torch.tensor([1.0]))
+    x3d, x2d, w2d, K, _ = make_problem(2, 16)
+    with pytest.raises(InputError, match="depth_range: expected one depth per RoI"):
+        sample_posterior(x3d, x2d, w2d, K, 8, depth_range=r)

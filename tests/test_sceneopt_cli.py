@@ -260,8 +260,8 @@ def test_cli_simulate_is_deterministic(tiny_multiview_dataset, tmp_path):
 
 
 def test_support_policy_drops_lone_outliers_and_says_so(exact_run, tiny_multiview_dataset, tmp_path):
-    """A lone outlier detection (one view) is a fused object of its own; the default policy (two
-    views) drops it and the summary names it; --min-views 1 keeps it."""
+    """A lone outlier detection (one view) is an object of its own; the default policy (two views)
+    does not fuse it (its view keeps its own estimate) and the summary says so; --min-views 1 fuses it."""
     dist, _ = exact_run
     dets = load_distributions(dist)
     lone = dets[0]
@@ -278,12 +278,16 @@ def test_support_policy_drops_lone_outliers_and_says_so(exact_run, tiny_multivie
     save_distributions(path, [*dets, dataclasses.replace(lone, distribution=shifted)])
     r = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "default")
     assert r.exit_code == 0, r.output
-    assert "dropped 1 seen in too few views" in r.output and f"scene {lone.scene_id} obj_id" in r.output
+    assert "1 objects not fused" in r.output
     r1 = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "all", "--min-views", "1")
     assert r1.exit_code == 0, r1.output
-    assert "dropped" not in r1.output.split("kept")[-1]
-    n_default = sum(len(s.objects) for s in load_scene_json(tmp_path / "default" / "scene.json"))
-    n_all = sum(len(s.objects) for s in load_scene_json(tmp_path / "all" / "scene.json"))
+    assert "not fused" not in r1.output.split("fused")[-1]
+    default = load_scene_json(tmp_path / "default" / "scene.json")
+    n_default = sum(o.fused for s in default for o in s.objects)
+    n_all = sum(o.fused for s in load_scene_json(tmp_path / "all" / "scene.json") for o in s.objects)
     assert n_all == n_default + 1
+    # Not dropped: the lone detection's own row is in results.csv.
+    (lone_obj,) = [o for s in default for o in s.objects if not o.fused]
+    assert [sup.own_score for sup in lone_obj.support] == [lone.distribution.score]
     r0 = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "bad", "--min-views", "0")
     assert r0.exit_code == 2 and "--min-views" in r0.output

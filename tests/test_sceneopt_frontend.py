@@ -213,11 +213,11 @@ def test_reassociation_detaches_a_detection_far_from_its_object():
     assert s.report.detached == 1
     sizes = sorted(len(o.support) for o in s.estimate.objects)
     assert sizes == [1, 3]
-    # The default support policy then drops the detached single-view object, and says so.
+    # The default support policy does not fuse the detached single-view object: its view keeps its
+    # own estimate (not dropped), and the report says so.
     (s,) = optimize_scenes([p], reports)
-    assert [len(o.support) for o in s.estimate.objects] == [3]
-    assert [(d.obj_id, d.n_views) for d in s.report.dropped] == [(1, 1)]
-    assert any("dropped: seen in 1 view(s)" in n for n in s.estimate.notes)
+    assert sorted((len(o.support), o.fused) for o in s.estimate.objects) == [(1, False), (3, True)]
+    assert [(d.obj_id, d.n_views) for d in s.report.unfused] == [(1, 1)]
 
 
 # ----------------------------------------------------------------------------- bad input

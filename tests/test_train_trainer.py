@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+import timm.optim
 import torch
 import yaml
 from torch.utils.data import default_collate
@@ -23,7 +24,7 @@ from eprogdr.net.model import EProGDR
 from eprogdr.pnp.layer import EProPnP
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.train.checkpoint import FORMAT, load_checkpoint, save_checkpoint
-from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, load_config
+from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, RANGER, load_config
 from eprogdr.train.losses import total_loss
 from eprogdr.train.sampler import GlobalBatchSampler
 from eprogdr.train.schedule import lr_factor
@@ -94,6 +95,40 @@ def test_a_few_steps_reduce_the_loss_on_a_fixed_batch(fixed_batch, phase):
     losses = _overfit(fixed_batch, phase)
     assert np.isfinite(losses).all()
     assert np.mean(losses[-3:]) < 0.9 * np.mean(losses[:3]), losses
+
+
+def _region_ce_after(fixed_batch, optimizer: str, head_init: str, steps: int) -> float:
+    """Region cross-entropy on the fixed batch after ``steps`` phase-1 steps of ``optimizer`` (timm name,
+    Ranger's betas and eps for Ranger as the trainer sets them) from a head initialised ``head_init``."""
+    cfg, geoms, obj_ids, batch = fixed_batch
+    torch.manual_seed(0)
+    net = dataclasses.replace(cfg.network, head_init=head_init)
+    model = EProGDR(
+        net, np.stack([geoms[o].bbox_min for o in obj_ids]), np.stack([geoms[o].bbox_size for o in obj_ids])
+    )
+    set_trainable(model, 1)
+    objects = object_tensors(geoms, obj_ids, torch.device("cpu"))
+    extra = {"betas": (0.95, 0.999), "eps": 1e-5} if optimizer == RANGER else {}
+    opt = timm.optim.create_optimizer_v2(model, optimizer, lr=1e-3, weight_decay=0.01, **extra)
+    for _ in range(steps):
+        out = model(**{k: batch[k] for k in NET_INPUTS})
+        loss, terms = total_loss(PHASE1_LOSSES, out, batch, objects)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+    return terms["region"]
+
+
+def test_the_cpu_recipe_learns_where_gdrnpps_initialisation_and_ranger_stand_still(fixed_batch):
+    # docs/training.md: RAdam's rectification and Lookahead keep the first steps' updates small, and
+    # weights of std 0.001 in front of GroupNorm turn over at every Adam step; the region head (65-way
+    # cross-entropy, ln 65 = 4.17 knowing nothing) shows it first.
+    steps = 30
+    gdrnpp = _region_ce_after(fixed_batch, RANGER, "gdrnpp", steps)
+    recipe = _region_ce_after(fixed_batch, "adamw", "torch", steps)
+    assert gdrnpp > 3.8, gdrnpp
+    assert recipe < gdrnpp - 0.4, (recipe, gdrnpp)
 
 
 def _state(path):

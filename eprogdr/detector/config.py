@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from eprogdr.errors import InputError
+from eprogdr.net.weights import check_pretrained
 from eprogdr.train.config import (
     OptimConfig,
     Precision,
@@ -44,13 +45,14 @@ class DetectorNetConfig:
     backbone: a timm model name, built with ``features_only``; its levels at ``output_stride`` and
     coarser are fused top-down (1x1 laterals, nearest upsampling, sum) into one map at ``output_stride``
     (4 or 8 px of the network input), where three heads predict class heatmaps, box size and sub-pixel
-    centre offset. pretrained: timm's ImageNet weights (they must be downloaded or cached; the shipped
-    demo detector is trained from scratch). neck_channels / head_channels: widths of the fused map and of
+    centre offset. pretrained: the weights the backbone starts from (``eprogdr.net.backbone``): None
+    (random), a package-shipped ImageNet checkpoint (``efficientnet-lite0``/``1``/``2``), ``timm`` (timm's
+    hub) or a state-dict path. neck_channels / head_channels: widths of the fused map and of
     the heads' hidden 3x3 convolution.
     """
 
     backbone: str = "regnetx_002"
-    pretrained: bool = False
+    pretrained: str | bool | None = None
     output_stride: int = 8
     neck_channels: int = 64
     head_channels: int = 64
@@ -58,6 +60,7 @@ class DetectorNetConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.backbone, str) or not self.backbone:
             raise InputError(f"expected a timm model name, got {self.backbone!r}", field="backbone")
+        object.__setattr__(self, "pretrained", check_pretrained(self.pretrained))
         if self.output_stride not in (4, 8):
             raise InputError(f"expected 4 or 8, got {self.output_stride!r}", field="output_stride")
         _positive_int(self, "neck_channels", "head_channels")

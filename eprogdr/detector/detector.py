@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from eprogdr.bop.detections import Detection
-from eprogdr.detector.config import DetectorNetConfig, detector_config_from_mapping
+from eprogdr.detector.config import detector_config_from_mapping
 from eprogdr.detector.model import CenterNet
 from eprogdr.detector.targets import decode, letterbox
 from eprogdr.errors import InputError
@@ -140,9 +140,8 @@ class Detector:
             raise InputError(f"its config is invalid ({e})", path=path) from None
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        # an inference copy: nothing to download, whatever the training config said
-        net_config = DetectorNetConfig(**{**vars(config.network), "pretrained": False})
-        model = CenterNet(net_config, len(obj_ids))
+        # the checkpoint's weights (and input normalisation) replace any pretrained ones: nothing to load
+        model = CenterNet(config.network, len(obj_ids), load_pretrained=False)
         load_weights(model, state, path)
         return cls(model, obj_ids, (config.data.input_width, config.data.input_height), options, device)
 

@@ -1,8 +1,9 @@
 """The CenterNet-style detector network: timm backbone → top-down fusion at the output stride → 3 heads.
 
-Input (B, 3, H, W) RGB in [0, 1] (ImageNet normalisation is inside the network); H and W multiples of
-the output stride s. Output at (H / s, W / s): class-heatmap logits (B, C, ·, ·), box size (B, 2, ·, ·)
-in output cells and sub-pixel centre offset (B, 2, ·, ·) in output cells (``eprogdr.detector.targets``).
+Input (B, 3, H, W) RGB in [0, 1] (the normalisation its weights need is inside the network,
+``eprogdr.net.backbone``); H and W multiples of the output stride s. Output at (H / s, W / s):
+class-heatmap logits (B, C, ·, ·), box size (B, 2, ·, ·) in output cells and sub-pixel centre offset
+(B, 2, ·, ·) in output cells (``eprogdr.detector.targets``).
 """
 
 from __future__ import annotations
@@ -10,18 +11,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import timm
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from eprogdr.detector.config import DetectorNetConfig
 from eprogdr.errors import InputError
+from eprogdr.net.backbone import InputNormalization, create_backbone, input_normalization
+from eprogdr.net.weights import IMAGENET
 
 HEATMAP_PRIOR = 0.1
 """Initial heatmap probability (CenterNet's bias of -2.19): keeps the focal loss finite at step 0."""
-_MEAN = (0.485, 0.456, 0.406)
-_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,16 +38,15 @@ def _head(c_in: int, c_hidden: int, c_out: int, bias: float = 0.0) -> nn.Sequent
 
 
 class CenterNet(nn.Module):
-    def __init__(self, config: DetectorNetConfig, num_classes: int):
+    def __init__(self, config: DetectorNetConfig, num_classes: int, *, load_pretrained: bool = True):
+        """load_pretrained: load the weights of ``config.pretrained`` (False when a checkpoint follows)."""
         super().__init__()
         self.config = config
         self.num_classes = int(num_classes)
-        try:
-            self.backbone = timm.create_model(
-                config.backbone, pretrained=config.pretrained, features_only=True
-            )
-        except RuntimeError as e:
-            raise InputError(f"timm cannot build it ({e})", field="network.backbone") from None
+        self.input_norm = InputNormalization(
+            input_normalization(config.backbone, config.pretrained, IMAGENET)
+        )
+        self.backbone = create_backbone(config.backbone, config.pretrained, load_weights=load_pretrained)
         reductions = self.backbone.feature_info.reduction()
         channels = self.backbone.feature_info.channels()
         s = config.output_stride
@@ -64,13 +63,11 @@ class CenterNet(nn.Module):
         self.heatmap = _head(n, h, self.num_classes, bias=-math.log((1 - HEATMAP_PRIOR) / HEATMAP_PRIOR))
         self.size = _head(n, h, 2)
         self.offset = _head(n, h, 2)
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, image: torch.Tensor) -> DetectorOutput:
         s = self.config.output_stride
         out_hw = (image.shape[-2] // s, image.shape[-1] // s)
-        feats = self.backbone((image - self.mean) / self.std)
+        feats = self.backbone(self.input_norm(image))
         y = self.lateral[-1](feats[self.levels[-1]])
         for lat, i in zip(reversed(self.lateral[:-1]), reversed(self.levels[:-1]), strict=True):
             f = feats[i]

@@ -158,7 +158,9 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
 
     device = info.device
     torch.manual_seed(config.seed + info.rank)
-    model = CenterNet(config.network, len(obj_ids)).to(device)
+    model = CenterNet(config.network, len(obj_ids), load_pretrained=init_ckpt is None and ckpt is None).to(
+        device
+    )
     if init_ckpt is not None:
         load_weights(model, init_ckpt["model"], init, "--init: its weights do not fit this run's network")
     if config.channels_last:

@@ -34,7 +34,14 @@ from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.estimator.depth_refine import depth_refine_translation
 from eprogdr.net.model import EProGDR, NetworkOutput
-from eprogdr.pnp.distribution import DepthPrior, DistributionOptions, pose_distribution, posterior_mode
+from eprogdr.pnp.distribution import (
+    DepthPrior,
+    DepthRange,
+    DistributionOptions,
+    box_depth_range,
+    pose_distribution,
+    posterior_mode,
+)
 from eprogdr.pnp.solve import solve_pnp
 from eprogdr.train.checkpoint import checkpoint_path, load_checkpoint, load_weights, save_inference_copy
 from eprogdr.train.config import config_from_mapping
@@ -145,7 +152,7 @@ class Estimator:
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         n = len(obj_ids)
-        model = EProGDR(config.network, np.zeros((n, 3)), np.ones((n, 3)))
+        model = EProGDR(config.network, np.zeros((n, 3)), np.ones((n, 3)), load_pretrained=False)
         load_weights(model, state, path)
         if models is None and path_or_name == DEMO:
             from eprogdr.synth.objects import demo_object
@@ -279,6 +286,7 @@ class Estimator:
         init = solve_pnp(out.x3d, out.x2d, w_init, batch["K"], candidates=net_cands).T_cam_obj
         cands = init[None] if net_cands is None else torch.cat([init[None], net_cands])
         gen = torch.Generator(device=self.device).manual_seed(o.seed)
+        depth_range = self.depth_range(detections, batch["K"])
         prior = None
         if depth is not None:
             prior = self._depth_prior(out, batch, cands, depth, K, crops, mask, detections)
@@ -296,6 +304,7 @@ class Estimator:
             options=DistributionOptions(on_invalid="none"),
             candidates=cands,
             depth_prior=prior,
+            depth_range=depth_range,
         )
         result: list[PoseDistribution | None] = []
         for i, dist in enumerate(dists):
@@ -305,6 +314,14 @@ class Estimator:
                 )
             result.append(dist)
         return result
+
+    def depth_range(self, detections: Sequence[Detection], K: torch.Tensor) -> DepthRange:
+        """The proper depth prior of each detection (``eprogdr.pnp.distribution``): the depths at which its
+        object (the extents the network was trained with) can project onto its box; K (B, 3, 3)."""
+        cls = torch.tensor([self.class_index[d.obj_id] for d in detections])
+        box_wh = torch.tensor([[d.bbox[2], d.bbox[3]] for d in detections], dtype=torch.float64)
+        extents = self.model.bbox_size.double().cpu()[cls]
+        return box_depth_range(box_wh, K.double().cpu(), extents)
 
     def _depth_prior(self, out: NetworkOutput, batch, cands, depth, K, crops, mask, detections) -> DepthPrior:
         """Each RoI's depth, measured at its image-only mode (the one ``pose_distribution`` starts from)

@@ -3,34 +3,49 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, get_args
 
 from eprogdr.errors import InputError
+from eprogdr.net.weights import check_pretrained
+
+HeadInit = Literal["gdrnpp", "torch"]
+"""Initial weights of the geometry head's convolutions (each followed by GroupNorm): ``gdrnpp``, normal
+with std 0.001 as GDRNPP; ``torch``, PyTorch's default (Kaiming-uniform). Under Adam-type optimizers a
+step moves every weight by about the learning rate, so weights of 0.001 in front of a scale-invariant
+GroupNorm change direction almost completely at each step until they have grown: ``docs/training.md``."""
 
 
 @dataclass(frozen=True)
 class NetworkConfig:
     """The network's shape.
 
-    backbone: a timm model name (``convnext_base`` as GDRNPP on GPU; ``convnext_atto``/``resnet18`` on CPU);
-    pretrained: load timm's ImageNet weights (needs them downloaded or cached; nothing here can be).
+    backbone: a timm model name (``convnext_base`` as GDRNPP on GPU; ``tf_efficientnet_lite0`` on CPU);
+    pretrained: the weights it starts from (``eprogdr.net.backbone``): None (random), a package-shipped
+    ImageNet checkpoint (``efficientnet-lite0``/``1``/``2``), ``timm`` (timm's hub) or a state-dict path.
     input_res / output_res: crop and dense-map sizes (256 / 64 published). head_channels: the geometry
     head's width (256 published). pnp_channels: Patch-PnP's conv width (128 published).
+    head_init: :data:`HeadInit`.
     backbone_kwargs: extra arguments of ``timm.create_model``, e.g. ``{ls_init_value: 1.0}``: ConvNeXt's
     layer scales start at 1e-6, which keeps a from-scratch network's blocks nearly off for the first
     thousands of steps (fine over 300 ImageNet epochs, not on a CPU budget).
     """
 
     backbone: str = "convnext_base"
-    pretrained: bool = False
+    pretrained: str | bool | None = None
     input_res: int = 256
     output_res: int = 64
     head_channels: int = 256
     pnp_channels: int = 128
     num_regions: int = 64
+    head_init: HeadInit = "gdrnpp"
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "pretrained", check_pretrained(self.pretrained))
+        if self.head_init not in get_args(HeadInit):
+            raise InputError(
+                f"expected one of {list(get_args(HeadInit))}, got {self.head_init!r}", field="head_init"
+            )
         if not isinstance(self.backbone_kwargs, dict) or not all(
             isinstance(k, str) for k in self.backbone_kwargs
         ):

@@ -5,6 +5,7 @@ Stride-32 features → deconv ×2, bilinear ×2, bilinear ×2 (each followed by 
 amodal mask 1, x̂ 3, region logits 1 + 64, and the two w2D logit channels (EPro-PnP). A global scale
 branch Linear(C_h → 2) on GAP(F), exponentiated, scales w2D per image axis. Init as EPro-PnP v2: the
 w2D rows of the output conv start at 0 (uniform weights), the scale branch at weight 0, bias 3 (e³ ≈ 20).
+The convolutions in front of GroupNorm start as GDRNPP's (std 0.001) or PyTorch's default (``init``).
 """
 
 from __future__ import annotations
@@ -55,7 +56,9 @@ def _block(c_in: int, c: int, up: str) -> nn.Sequential:
 
 
 class GeometryHead(nn.Module):
-    def __init__(self, in_channels: int, channels: int, num_classes: int):
+    def __init__(self, in_channels: int, channels: int, num_classes: int, init: str = "gdrnpp"):
+        """init: ``gdrnpp`` (std 0.001) or ``torch`` (PyTorch's default) for the convolutions in front of
+        GroupNorm (``eprogdr.net.config.HeadInit``)."""
         super().__init__()
         self.num_classes = num_classes
         self.blocks = nn.Sequential(
@@ -66,7 +69,7 @@ class GeometryHead(nn.Module):
         self.out = nn.Conv2d(channels, num_classes * PER_CLASS, 1)
         self.scale = nn.Linear(channels, 2)
         for m in self.blocks.modules():
-            if isinstance(m, nn.Conv2d | nn.ConvTranspose2d):
+            if isinstance(m, nn.Conv2d | nn.ConvTranspose2d) and init == "gdrnpp":
                 nn.init.normal_(m.weight, std=0.001)
             elif isinstance(m, nn.GroupNorm):
                 nn.init.ones_(m.weight)

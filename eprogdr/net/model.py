@@ -17,15 +17,15 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-import timm
 import torch
 from torch import nn
 
-from eprogdr.errors import InputError
+from eprogdr.net.backbone import InputNormalization, create_backbone, input_normalization
 from eprogdr.net.config import NetworkConfig
 from eprogdr.net.geometry_head import GeometryHead, HeadOutput
 from eprogdr.net.patch_pnp import PatchPnP
 from eprogdr.net.pose_decoding import ray_rotation, rot6d_to_matrix, site_to_translation
+from eprogdr.net.weights import IDENTITY
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,26 +61,32 @@ def _float32(head: HeadOutput) -> HeadOutput:
 
 
 class EProGDR(nn.Module):
-    def __init__(self, config: NetworkConfig, bbox_min: np.ndarray, bbox_size: np.ndarray):
-        """bbox_min, bbox_size: (C, 3) metres, one row per class (the checkpoint's object order)."""
+    def __init__(
+        self,
+        config: NetworkConfig,
+        bbox_min: np.ndarray,
+        bbox_size: np.ndarray,
+        *,
+        load_pretrained: bool = True,
+    ):
+        """bbox_min, bbox_size: (C, 3) metres, one row per class (the checkpoint's object order).
+        load_pretrained: load the weights of ``config.pretrained`` (False when a checkpoint follows); the
+        input normalisation they need is set either way, and a checkpoint carries it."""
         super().__init__()
         self.config = config
-        try:
-            self.backbone = timm.create_model(
-                config.backbone,
-                pretrained=config.pretrained,
-                features_only=True,
-                out_indices=(-1,),
-                **config.backbone_kwargs,
-            )
-        except (RuntimeError, TypeError) as e:
-            raise InputError(
-                f"timm cannot build {config.backbone!r} with {config.backbone_kwargs}: {e}",
-                field="network.backbone",
-            ) from None
+        self.input_norm = InputNormalization(
+            input_normalization(config.backbone, config.pretrained, IDENTITY)
+        )
+        self.backbone = create_backbone(
+            config.backbone,
+            config.pretrained,
+            load_weights=load_pretrained,
+            out_indices=(-1,),
+            **config.backbone_kwargs,
+        )
         c_feat = self.backbone.feature_info.channels()[-1]
         num_classes = len(bbox_min)
-        self.head = GeometryHead(c_feat, config.head_channels, num_classes)
+        self.head = GeometryHead(c_feat, config.head_channels, num_classes, config.head_init)
         self.patch_pnp = PatchPnP(config.output_res, config.num_regions, config.pnp_channels)
         self.register_buffer("bbox_min", torch.as_tensor(np.asarray(bbox_min), dtype=torch.float32))
         self.register_buffer("bbox_size", torch.as_tensor(np.asarray(bbox_size), dtype=torch.float32))
@@ -99,7 +105,7 @@ class EProGDR(nn.Module):
     ) -> NetworkOutput:
         """roi_img (B, 3, I, I) in [0, 1]; class_index (B,); coord2d (B, 2, R, R); x2d (B, N, 2) px;
         center, box_wh (B, 2) px; zoom (B,) = R / s; scale (B,) = s px; K (B, 3, 3)."""
-        feats = self.backbone(roi_img)[-1]
+        feats = self.backbone(self.input_norm(roi_img))[-1]
         head = _float32(self.head(feats, class_index))
         lo = self.bbox_min[class_index][:, :, None, None]
         size = self.bbox_size[class_index][:, :, None, None]

@@ -13,8 +13,10 @@ from eprogdr.pnp.cost import linearize as linearize
 from eprogdr.pnp.cost import residuals_and_jacobian as residuals_and_jacobian
 from eprogdr.pnp.covariance import internal_to_gtsam_covariance as internal_to_gtsam_covariance
 from eprogdr.pnp.distribution import DepthPrior as DepthPrior
+from eprogdr.pnp.distribution import DepthRange as DepthRange
 from eprogdr.pnp.distribution import DistributionOptions as DistributionOptions
 from eprogdr.pnp.distribution import PosteriorSamples as PosteriorSamples
+from eprogdr.pnp.distribution import box_depth_range as box_depth_range
 from eprogdr.pnp.distribution import hdr_level as hdr_level
 from eprogdr.pnp.distribution import hdr_levels as hdr_levels
 from eprogdr.pnp.distribution import log_density_at as log_density_at

@@ -36,6 +36,16 @@ the samples spread over metres along the ray. The mode and covariance become the
 of the conditioned posterior (a Kalman update of the image's: ``DepthPrior.start``), AMIS samples the
 conditioned target from there, and ``log_density`` is normalised over it.
 
+The depth prior (``DepthRange``): the correspondences of a weak network fix t_z least. Far along the
+ray every point projects near the box centre and the Huber cost grows only linearly, so f tends to a
+finite constant while the volume of poses at depth z grows as z²: under a prior uniform in t the
+posterior is improper, and the samples of a diffuse w2D ran off to tens of metres (and behind the
+camera). Every distribution therefore has a proper prior on its depth: the object lies in front of the
+camera at a depth that its box allows, z ∈ [z_min, z_max] (``box_depth_range``), with density ∝ z⁻³
+there — uniform in log z on the frustum of the box, which cancels the z² growth of the volume (the
+scale-invariant prior of a distance). The cost becomes f(y) + 3 log t_z inside the range and +∞ outside.
+A mode outside the range starts the sampler at the nearest bound along its ray.
+
 Degenerate input: call-level problems (shapes, NaN, negative weights, bad K) raise ``InputError`` from
 ``solve_pnp``; RoIs that ``solve_pnp`` flags, or whose samples have no finite weight, raise ``InputError``
 naming the RoI and the reason (``on_invalid="raise"``, the default) or give ``None`` at that position
@@ -119,6 +129,69 @@ class DepthPrior:
         """(t_z − z)² / (2σ²) of poses y (..., B, 7), in y's dtype (0 where not measured)."""
         z, sigma = self.z.to(y), self.sigma.to(y)
         return 0.5 * ((y[..., 2] - z) / sigma).square()
+
+
+@dataclass(frozen=True, eq=False)
+class DepthRange:
+    """The proper depth prior of each RoI (module docstring): density ∝ t_z⁻³ on [z_min, z_max], zero
+    outside. z_min, z_max: (B,) metres, 0 < z_min < z_max (``box_depth_range`` builds them)."""
+
+    z_min: torch.Tensor
+    z_max: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.z_min.ndim != 1 or self.z_max.shape != self.z_min.shape:
+            raise InputError(
+                f"expected z_min and z_max of shape (B,), got {tuple(self.z_min.shape)} and "
+                f"{tuple(self.z_max.shape)}",
+                field="depth_range",
+            )
+        ok = torch.isfinite(self.z_min) & torch.isfinite(self.z_max) & (self.z_min > 0)
+        if not bool((ok & (self.z_max > self.z_min)).all()):
+            raise InputError("expected finite depths with 0 < z_min < z_max", field="depth_range")
+
+    def cost(self, y: torch.Tensor) -> torch.Tensor:
+        """3 log t_z inside the range, +inf outside, for poses y (..., B, 7), in y's dtype."""
+        z = y[..., 2]
+        lo, hi = self.z_min.to(y), self.z_max.to(y)
+        inside = (z >= lo) & (z <= hi)
+        return torch.where(inside, 3.0 * z.clamp_min(1e-12).log(), torch.full_like(z, math.inf))
+
+    def clamp(self, y: torch.Tensor) -> torch.Tensor:
+        """Poses y (B, 7) moved along their rays (t scaled) so that t_z lies in the range."""
+        z = y[:, 2]
+        target = torch.minimum(torch.maximum(z, self.z_min.to(y)), self.z_max.to(y))
+        scale = torch.where(z > 0, target / torch.where(z > 0, z, torch.ones_like(z)), torch.ones_like(z))
+        t = torch.where((z > 0)[:, None], y[:, :3] * scale[:, None], torch.stack(
+            [torch.zeros_like(z), torch.zeros_like(z), target], -1))
+        return torch.cat([t, y[:, 3:]], -1)
+
+
+BOX_LOOSE = 2.0
+"""A box may be up to this factor larger than the object's projection (a loose detection)."""
+BOX_OCCLUDED = 4.0
+"""… and up to this factor smaller (occlusion, truncation at the image border)."""
+
+
+def box_depth_range(box_wh: torch.Tensor, K: torch.Tensor, extents: torch.Tensor) -> DepthRange:
+    """The depths at which an object of bounding-box ``extents`` (B, 3) metres (its model frame) can
+    project onto a box of ``box_wh`` (B, 2) px through K (B, 3, 3).
+
+    With D the extents' diagonal (≥ the object's diameter) and b their middle value, the projection's
+    largest side P at depth z satisfies f·(b/√2)/(z + D/2) ≤ P ≤ f·D/(z − D/2) (some edge of length ≥ b
+    is at most 45° off the image plane), and P ∈ [s/BOX_LOOSE, BOX_OCCLUDED·s] for the box's largest side
+    s. So z ≤ BOX_LOOSE·f·D/s + D/2 and z ≥ max(D/2, f·b/(√2·BOX_OCCLUDED·s) − D/2): in front of the
+    camera, with the whole object at positive depth.
+    """
+    box_wh, K, extents = (torch.as_tensor(a, dtype=torch.float64) for a in (box_wh, K, extents))
+    s = box_wh.amax(-1).clamp_min(1.0)
+    f_lo = torch.minimum(K[:, 0, 0], K[:, 1, 1]).abs()
+    f_hi = torch.maximum(K[:, 0, 0], K[:, 1, 1]).abs()
+    diag = extents.norm(dim=-1)
+    mid = extents.median(dim=-1).values
+    z_max = BOX_LOOSE * f_hi * diag / s + 0.5 * diag
+    z_min = torch.maximum(0.5 * diag, f_lo * mid / (math.sqrt(2.0) * BOX_OCCLUDED * s) - 0.5 * diag)
+    return DepthRange(z_min, torch.maximum(z_max, 2.0 * z_min))
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,19 +325,23 @@ def sample_posterior(
     bounds: Bounds | None = None,
     candidates: torch.Tensor | None = None,
     depth_prior: DepthPrior | None = None,
+    depth_range: DepthRange | None = None,
 ) -> PosteriorSamples:
     """Mode, Laplace covariance and AMIS samples with densities for B RoIs at once (no gradient).
 
     x3d (B, N, 3) metres, object frame; x2d (B, N, 2) pixels; w2d (B, N, 2) >= 0; K (B, 3, 3).
     candidates: extra initial poses for the mode search (``solve_pnp``), (B, 4, 4) or (C, B, 4, 4).
     depth_prior: a measured depth per RoI (module docstring), or None.
+    depth_range: the proper prior on depth (:class:`DepthRange`); None: the improper flat prior of
+    EPro-PnP (kept for the layer's own tests; every estimator distribution has one).
     Invalid RoIs are flagged in ``valid``/``reasons``; their numbers are finite but meaningless.
     """
     x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
     num_samples = _check_sample_memory(num_samples, x3d.shape[0], options.amis, x3d.device)
-    if depth_prior is not None and depth_prior.z.shape[0] != x3d.shape[0]:
-        raise InputError(f"expected one depth per RoI ({x3d.shape[0]}), got {depth_prior.z.shape[0]}",
-                         field="depth_prior")
+    for name, prior in (("depth_prior", depth_prior), ("depth_range", depth_range)):
+        n = None if prior is None else next(iter(vars(prior).values())).shape[0]
+        if n is not None and n != x3d.shape[0]:
+            raise InputError(f"expected one depth per RoI ({x3d.shape[0]}), got {n}", field=name)
     sol = _solve_mode(x3d, x2d, w2d, K, bounds, options, candidates)
     amis_opts = dataclasses.replace(options.amis, num_samples=int(num_samples))
     dt = options.solver.compute_dtype or x3d.dtype
@@ -276,13 +353,18 @@ def sample_posterior(
 
         def cost_fn(y: torch.Tensor) -> torch.Tensor:
             f = evaluate_cost(y, x3d_c, x2d_c, w2d_c, K_c, delta=delta, bounds=bounds_c, z_min=lm.z_min)
-            return f if depth_prior is None else f + depth_prior.cost(y)
+            if depth_prior is not None:
+                f = f + depth_prior.cost(y)
+            return f if depth_range is None else f + depth_range.cost(y)
 
         y_start, cov_start = sol.y.detach(), sol.cov_internal.detach()
         covariance, cost_mode = sol.covariance, sol.cost
         if depth_prior is not None:
             y_start, cov_start = depth_prior.start(y_start.double(), cov_start.double())
-            covariance = internal_to_gtsam_covariance(cov_start, y_start)
+        if depth_range is not None:
+            y_start = depth_range.clamp(y_start.double())
+        if depth_prior is not None or depth_range is not None:
+            covariance = internal_to_gtsam_covariance(cov_start.double(), y_start.double())
             cost_mode = cost_fn(y_start.to(dt)[None])[0]
         res = amis(cost_fn, y_start, cov_start, amis_opts, generator, cost_dtype=dt)
         cost = res.cost.double()
@@ -342,6 +424,7 @@ def pose_distribution(
     bounds: Bounds | None = None,
     candidates: torch.Tensor | None = None,
     depth_prior: DepthPrior | None = None,
+    depth_range: DepthRange | None = None,
 ) -> list[PoseDistribution | None]:
     """One :class:`PoseDistribution` of ``T_cam_obj`` per RoI.
 
@@ -358,6 +441,7 @@ def pose_distribution(
         candidates: extra initial ``T_cam_obj`` (B, 4, 4) or (C, B, 4, 4) competing on cost with EPnP
             (e.g. a pose from filtered correspondences, or a network's direct pose).
         depth_prior: a measured depth per RoI (:class:`DepthPrior`, module docstring), or None.
+        depth_range: the proper prior on depth per RoI (:class:`DepthRange`, module docstring), or None.
 
     Returns:
         B distributions; ``None`` for an invalid RoI only with ``options.on_invalid == "none"``.
@@ -379,7 +463,7 @@ def pose_distribution(
         box = _per_roi("bboxes", bboxes, b, 0.0, (4,))
     post = sample_posterior(x3d, x2d, w2d, K, num_samples, n_train_points=n_train_points,
                             generator=generator, options=options, bounds=bounds, candidates=candidates,
-                            depth_prior=depth_prior)
+                            depth_prior=depth_prior, depth_range=depth_range)
     bad = [f"RoI {i}: {r}" for i, r in enumerate(post.reasons) if r]
     if bad and options.on_invalid == "raise":
         raise InputError("degenerate PnP problem: " + "; ".join(bad), field="x3d/x2d/w2d")
@@ -422,11 +506,13 @@ def log_density_at(
     relative_delta: float = 0.1,
     z_min: float = 0.01,
     bounds: Bounds | None = None,
+    depth_range: DepthRange | None = None,
 ) -> torch.Tensor:
     """log p(T) = −f(T) − log Ẑ + log 2 w.r.t. Haar(π²) x Lebesgue, at arbitrary poses (float64).
 
     T_cam_obj: (M, B, 4, 4) or (B, 4, 4); log_normalizer: (B,) (``PosteriorSamples.log_normalizer``).
-    Returns (M, B) or (B,). The same ``n_train_points`` and cost settings as for sampling must be used.
+    Returns (M, B) or (B,). The same ``n_train_points``, cost settings and ``depth_range`` as for
+    sampling must be used (−inf outside the range).
     """
     _check_finite_poses(T_cam_obj, "T_cam_obj")
     w = corrected_weights(w2d, n_train_points).detach().double()
@@ -436,6 +522,8 @@ def log_density_at(
         y = matrix_to_yvec(T_cam_obj.detach().double())
         b_d = None if bounds is None else (bounds[0].double(), bounds[1].double())
         f = evaluate_cost(y, x3d_d, x2d_d, w, K_d, delta=delta, bounds=b_d, z_min=z_min)
+        if depth_range is not None:
+            f = f + depth_range.cost(y)
         return -f - log_normalizer.double() + LOG_2
 
 
@@ -468,8 +556,10 @@ def hdr_levels(
     *,
     n_train_points: int | None = None,
     options: DistributionOptions | None = None,
+    depth_range: DepthRange | None = None,
 ) -> np.ndarray:
-    """HDR levels (B,) of the true poses T_true (B, 4, 4) under the distributions of the same B RoIs.
+    """HDR levels (B,) of the true poses T_true (B, 4, 4) under the distributions of the same B RoIs
+    (sampled with the same ``depth_range``; a true pose outside it has level 1).
 
     The density at T_true is evaluated from the correspondences (the same ones and the same
     ``n_train_points`` as given to :func:`pose_distribution`). log Ẑ is not stored in a distribution; it
@@ -498,8 +588,9 @@ def hdr_levels(
     zero = torch.zeros(b, dtype=torch.float64, device=x3d.device)
     # With log Ẑ = 0 this is −f + log 2 at both poses: the difference is exact.
     rel = log_density_at(torch.stack([T_true, T_ref]), x3d, x2d, w2d, K, zero, n_train_points=n_train_points,
-                         relative_delta=lm.relative_delta, z_min=lm.z_min).cpu().numpy()
+                         relative_delta=lm.relative_delta, z_min=lm.z_min,
+                         depth_range=depth_range).cpu().numpy()
     out = np.empty(b)
     for i, (d, j) in enumerate(zip(dists, ref, strict=True)):
-        out[i] = hdr_level(d, d.log_density[j] + rel[0, i] - rel[1, i])
+        out[i] = hdr_level(d, d.log_density[j] + rel[0, i] - rel[1, i]) if np.isfinite(rel[0, i]) else 1.0
     return out

@@ -86,11 +86,18 @@ class OptimConfig:
     grad_clip: float = 10.0
 
 
+RANGER = "lookahead_radamw"
+"""GDRNPP's optimizer, Ranger (timm: RAdam with decoupled weight decay + Lookahead)."""
+
+
 @dataclass(frozen=True)
 class PhaseConfig:
     """One training phase. ``batch_size`` is the global batch (split over processes); ``patience``: stop
-    after this many validations without a better ADD(-S) 0.1d (0: never)."""
+    after this many validations without a better ADD(-S) 0.1d (0: never). ``optimizer``: a timm optimizer
+    name (``timm.optim.create_optimizer_v2``); GDRNPP's Ranger by default, ``adamw`` for the CPU recipe
+    (``docs/training.md``: RAdam's rectification and Lookahead cut the first few hundred steps' progress)."""
 
+    optimizer: str = RANGER
     batch_size: int = 48
     max_steps: int = 10000
     optim: OptimConfig = OptimConfig()
@@ -182,8 +189,13 @@ def _convert(hint: Any, value: Any, where: str, path: Path | None):
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        hint = next(a for a in args if a is not type(None))
-        return _convert(hint, value, where, path)
+        options = [a for a in args if a is not type(None)]
+        for option in options[:-1]:
+            try:
+                return _convert(option, value, where, path)
+            except InputError:
+                pass
+        return _convert(options[-1], value, where, path)
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise InputError(f"expected a list, got {value!r}", path=path, field=where)

@@ -32,7 +32,7 @@ from eprogdr.pnp.layer import EProPnP, EProPnPOptions
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.pnp.solve import solve_pnp
 from eprogdr.train.checkpoint import load_checkpoint
-from eprogdr.train.config import PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
+from eprogdr.train.config import RANGER, PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
 from eprogdr.train.distributed import DistInfo, all_reduce_mean, init_distributed, shutdown
 from eprogdr.train.holdout import evenly_spaced, held_out_scenes
 from eprogdr.train.losses import ObjectTensors, total_loss
@@ -224,7 +224,10 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     device = info.device
     torch.manual_seed(config.seed + info.rank)
     model = EProGDR(
-        net, np.stack([geoms[o].bbox_min for o in obj_ids]), np.stack([geoms[o].bbox_size for o in obj_ids])
+        net,
+        np.stack([geoms[o].bbox_min for o in obj_ids]),
+        np.stack([geoms[o].bbox_size for o in obj_ids]),
+        load_pretrained=ckpt is None and init_ckpt is None,  # a checkpoint's weights replace them
     ).to(device)
     if init_ckpt is not None:
         model.load_state_dict(init_ckpt["model"])
@@ -236,14 +239,16 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     # Ranger as in GDRNPP (RAdam + Lookahead α 0.5, k 6, betas (0.95, 0.999), eps 1e-5) with *decoupled*
     # weight decay, and none on norms, biases and ConvNeXt's layer scales (timm's 1-D parameter groups):
     # coupled L2 at 0.01 drove every layer scale of a from-scratch ConvNeXt to 0, turning its blocks off.
-    optimizer = timm.optim.create_optimizer_v2(
-        model,
-        "lookahead_radamw",
-        lr=pcfg.optim.lr,
-        weight_decay=pcfg.optim.weight_decay,
-        betas=(0.95, 0.999),
-        eps=1e-5,
-    )
+    # Other optimizers take timm's defaults for their betas and eps.
+    ranger = {"betas": (0.95, 0.999), "eps": 1e-5} if pcfg.optimizer == RANGER else {}
+    try:
+        optimizer = timm.optim.create_optimizer_v2(
+            model, pcfg.optimizer, lr=pcfg.optim.lr, weight_decay=pcfg.optim.weight_decay, **ranger
+        )
+    except (AssertionError, ValueError, KeyError) as e:
+        raise InputError(
+            f"timm has no optimizer {pcfg.optimizer!r} ({e})", field=f"phase{phase}.optimizer"
+        ) from None
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, pcfg.max_steps, pcfg.optim)
     )

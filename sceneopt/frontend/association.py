@@ -64,11 +64,17 @@ def component_sigmas(det: SceneDetection, corners: np.ndarray) -> np.ndarray:
     return np.array([corner_sigma(c.covariance, corners) for c in det.components])
 
 
+def widened_gate(
+    sig_a: np.ndarray, sig_b: np.ndarray, threshold: float, gate_sigmas: float, cap: float = np.inf
+) -> np.ndarray:
+    """Agreement thresholds of pairs with RMS corner uncertainties σ_a, σ_b (broadcast):
+    min(cap, max(threshold, gate_sigmas · sqrt(σ_a² + σ_b²)))."""
+    return np.minimum(cap, np.maximum(threshold, gate_sigmas * np.sqrt(sig_a**2 + sig_b**2)))
+
+
 def gates(sig_a: np.ndarray, sig_b: np.ndarray, options: AssociationOptions) -> np.ndarray:
     """(A, B) agreement thresholds of component pairs: max(threshold, k * sqrt(σ_a² + σ_b²))."""
-    return np.maximum(
-        options.threshold, options.gate_sigmas * np.sqrt(sig_a[:, None] ** 2 + sig_b[None] ** 2)
-    )
+    return widened_gate(sig_a[:, None], sig_b[None], options.threshold, options.gate_sigmas)
 
 
 def pairwise_component_distances(
@@ -149,7 +155,7 @@ def _pair_gate(
     i: np.ndarray, j: np.ndarray, sigma: np.ndarray, view: np.ndarray, options: AssociationOptions
 ) -> np.ndarray:
     """The gate of the pairs (i, j), −inf for two poses of one view (never compared)."""
-    g = np.maximum(options.threshold, options.gate_sigmas * np.sqrt(sigma[i] ** 2 + sigma[j] ** 2))
+    g = widened_gate(sigma[i], sigma[j], options.threshold, options.gate_sigmas)
     return np.where(view[i] != view[j], g, -np.inf)
 
 

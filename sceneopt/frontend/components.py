@@ -1,6 +1,19 @@
 """Compress a pose distribution into a few Gaussian mixture components plus an outlier component.
 
-Samples are clustered greedily: the first centre is the distribution's mode, then the heaviest
+Samples the mode contradicts are not trusted: a sample whose box centre lies along the mode's
+viewing ray outside the mode's own depth interval (the mode's depth ± ``depth_sigmas`` Laplace
+standard deviations of that depth, plus the box's half diagonal so that any other orientation of
+an object overlapping the mode's is allowed) is where the estimator's own fit at its optimum says
+the object cannot be. An RGB-only posterior whose density stays almost flat along the ray (an
+improper depth likelihood) puts most of its importance mass there, metres away, by volume rather
+than by density: with the shipped estimator 97 % of the weight of the median RGB-only distribution,
+the heaviest sample a median 8.9 m from the mode while the modes are 6.5 cm from the truth. Such
+samples become no component: their mass is dropped before clustering (the kept components share
+``1 - outlier_weight`` as always), so the detection's factor keeps the mode with its own Laplace
+depth uncertainty, which is what triangulation across views needs. Different rotations and other
+modes at the same depth (a flipped mug, a turned bottle) are never contradicted.
+
+The trusted samples are clustered greedily: the first centre is the distribution's mode, then the heaviest
 unassigned sample is each new centre; every sample within the clustering radius of a centre, by the
 symmetry-aware corner distance, joins it. The mode's cluster keeps the mode as its mean: it is the
 solver's optimum, while a mean of importance-weighted samples carries their Monte-Carlo noise (with
@@ -18,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from eprogdr.distribution import PoseDistribution
 from eprogdr.errors import InputError
@@ -48,6 +62,13 @@ class ComponentOptions:
     mean_iterations: Log/Exp iterations of the SE(3) mean.
     max_leaders: clustering stops after this many clusters (heaviest samples first); samples left
         over from a diffuse cloud are not represented (the outlier component covers them).
+    depth_sigmas: a sample is contradicted by the mode when its box centre's depth along the mode's
+        ray is farther from the mode's than this many Laplace standard deviations of that depth plus
+        the box's half diagonal (3.29: the two-sided 99.9 % level of a Gaussian); None trusts
+        every sample.
+    mode_level: samples inside the mode's Laplace region at this level (squared Mahalanobis under
+        the Laplace covariance ≤ the χ²₆ quantile, nearest symmetric copy) join the mode's cluster
+        (None: only those within the clustering radius).
     """
 
     k_max: int = 4
@@ -60,6 +81,8 @@ class ComponentOptions:
     min_component_mass: float = 0.01
     mean_iterations: int = 30
     max_leaders: int = 64
+    depth_sigmas: float | None = 3.29
+    mode_level: float | None = 0.99
 
     def __post_init__(self) -> None:
         for name in ("k_max", "max_leaders", "mean_iterations"):
@@ -77,6 +100,10 @@ class ComponentOptions:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise InputError(f"must be finite and > 0, got {value}", field=name)
+        if self.depth_sigmas is not None and not (np.isfinite(self.depth_sigmas) and self.depth_sigmas > 0):
+            raise InputError(
+                f"must be finite and > 0, or None, got {self.depth_sigmas}", field="depth_sigmas"
+            )
 
     @property
     def outlier_covariance(self) -> np.ndarray:
@@ -109,6 +136,28 @@ def corner_sigma(covariance: np.ndarray, corners: np.ndarray) -> float:
     """RMS displacement (m) of the corners (P, 3) under the tangent covariance (6, 6) [ω, v]."""
     J = np.concatenate([-hat(corners), np.broadcast_to(np.eye(3), (len(corners), 3, 3))], axis=-1)  # (P,3,6)
     return float(np.sqrt(np.mean(np.einsum("pij,jk,pik->p", J, covariance, J))))
+
+
+def contradicted_by_mode(
+    X: np.ndarray, mode: np.ndarray, laplace: np.ndarray, corners: np.ndarray, sigmas: float
+) -> np.ndarray:
+    """(M,) True where a sample X (M, 4, 4) lies along the mode's ray outside its depth interval.
+
+    The depth is that of the box centre along the mode's viewing ray; its standard deviation at the
+    mode comes from the Laplace covariance (6, 6) [ω, v] (the centre moves by R (ω x c + v)); the
+    interval is ± (sigmas x that deviation + the box's half diagonal).
+    """
+    c = corners.mean(0)
+    centre = mode[:3, :3] @ c + mode[:3, 3]
+    dist = float(np.linalg.norm(centre))
+    if dist <= 0.0:
+        return np.zeros(len(X), dtype=bool)
+    ray = centre / dist
+    J = mode[:3, :3] @ np.concatenate([-hat(c), np.eye(3)], axis=-1)  # (3, 6): centre in the camera
+    sigma = float(np.sqrt(max(ray @ J @ laplace @ J.T @ ray, 0.0)))
+    half_diagonal = 0.5 * float(np.linalg.norm(corners.max(0) - corners.min(0)))
+    depth = (X[:, :3, :3] @ c + X[:, :3, 3]) @ ray
+    return np.abs(depth - dist) > sigmas * sigma + half_diagonal
 
 
 def _floor_covariance(sample_cov: np.ndarray, floor: np.ndarray) -> np.ndarray:
@@ -159,23 +208,38 @@ def compress_distribution(
     logw = np.asarray(dist.log_weights, dtype=np.float64)
     if np.any(np.isnan(logw)):
         raise InputError("log weights contain NaN", field="log_weights")
+    laplace = np.asarray(dist.covariance, dtype=np.float64)
+    mode = np.asarray(dist.mode, dtype=np.float64)
     keep = np.isfinite(logw)
+    if opt.depth_sigmas is not None:
+        keep &= ~contradicted_by_mode(X, mode, laplace, pts, opt.depth_sigmas)
+    if not np.any(keep):
+        # Every sample is contradicted by the mode: the mode with its Laplace covariance is all the
+        # distribution says that can be trusted.
+        comp = MixtureComponent(T_cam_obj=mode, covariance=laplace, weight=1.0 - opt.outlier_weight)
+        return (comp,), float(opt.outlier_weight), opt.outlier_covariance
     X, w = X[keep], np.exp(logw[keep] - np.max(logw[keep]))
     # Re-orthonormalise float32 samples so Log/Exp are exact.
     U, _, Vt = np.linalg.svd(X[:, :3, :3])
     X[:, :3, :3] = U @ Vt
-    laplace = np.asarray(dist.covariance, dtype=np.float64)
     diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     radius = max(
         opt.cluster_radius,
         min(opt.cluster_sigmas * corner_sigma(laplace, pts), opt.cluster_radius_max_fraction * diag),
     )
 
-    mode = np.asarray(dist.mode, dtype=np.float64)
     order = np.argsort(-w)
     label = np.full(len(w), -1)
-    d, _ = symmetric_distance(X, mode, pts, sym)
+    d, best = symmetric_distance(X, mode, pts, sym)
     label[d <= radius] = 0
+    if opt.mode_level is not None:
+        # Samples inside the mode's own Laplace region are the mode's spread, not other modes: as
+        # separate narrow components they become false modes that the max-sum solve locks onto
+        # across views (with the shipped estimator's RGB-D output, 4 components of ~0.25 each per
+        # detection, 5-16 cm apart, where its Laplace rotation sigma is ~47°).
+        xi = se3_log(invert_pose(mode)[None] @ X @ sym[best])
+        m2 = np.einsum("ni,ij,nj->n", xi, np.linalg.inv(laplace), xi)
+        label[m2 <= chi2.ppf(opt.mode_level, 6)] = 0
     centres = [mode]
     for i in order:
         if label[i] >= 0:

@@ -30,8 +30,9 @@ class PipelineOptions:
     Mahalanobis, 6 dof; default the 99.9 % χ² quantile). reassociation_rounds: at most this many
     re-solves. front_end: "all" associates and initialises with every component of every detection
     (this project's front-end); "top" with each detection's top component only (CosyPose's, for the
-    baselines): the problem keeps all components either way. support: which solved objects are
-    reported (``sceneopt.frontend.support``; default: seen in at least two views).
+    baselines): the problem keeps all components either way. support: where the fused pose is
+    reported and where each view keeps its own estimate (``sceneopt.frontend.support``; default: an
+    object is fused where at least two views support it).
     """
 
     component: ComponentOptions = field(default_factory=ComponentOptions)

@@ -29,7 +29,7 @@ from sceneopt.frontend.components import make_detection
 from sceneopt.frontend.initialization import initialize_unknown_cameras
 from sceneopt.frontend.options import CAMERA_MODES, PipelineOptions
 from sceneopt.frontend.ransac import match_views
-from sceneopt.frontend.support import DroppedObject
+from sceneopt.frontend.support import UnfusedObject
 from sceneopt.frontend.validation import DatasetLike, validate_detections
 from sceneopt.problem import SceneProblem, View
 
@@ -41,8 +41,11 @@ class SceneReport:
     skipped_views: views without any detection (left out). view_groups: groups of views solved
     together; free_gauge[g]: group g has no camera prior, so its frame is fixed by a gauge prior on
     ``gauge_views[g]`` (unknown cameras). detached / attached: detections re-associated after the
-    solve. build_seconds: wall time of building this scene's problem. kept / dropped: the objects
-    the support policy kept (a count) and left out.
+    solve. build_seconds: wall time of building this scene's problem. fused / unfused: the objects
+    the support policy fused (a count) and did not fuse (their views keep their own estimates);
+    dissents: detections of fused objects whose view keeps its own estimate. unplaced: views
+    (unknown cameras) that the solve did not place with consistent support; each is its own view
+    group in ``view_groups`` and keeps its single-view estimates.
     """
 
     scene_id: int
@@ -56,14 +59,21 @@ class SceneReport:
     detached: int = 0
     attached: int = 0
     build_seconds: float = 0.0
-    kept: int = 0
-    dropped: tuple[DroppedObject, ...] = ()
+    fused: int = 0
+    unfused: tuple[UnfusedObject, ...] = ()
+    dissents: int = 0
+    unplaced: tuple[int, ...] = ()
 
     @property
     def messages(self) -> list[str]:
         out = []
         if self.skipped_views:
             out.append(f"scene {self.scene_id}: views {list(self.skipped_views)} have no detections; skipped")
+        if self.unplaced:
+            out.append(
+                f"scene {self.scene_id}: views {list(self.unplaced)} could not be placed consistently "
+                "with the others; each keeps its single-view estimates"
+            )
         if len(self.view_groups) > 1:
             parts = [
                 f"{list(g)} (gauge at view {gv})" if free else f"{list(g)} (anchored by camera priors)"

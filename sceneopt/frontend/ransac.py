@@ -38,7 +38,7 @@ import numpy as np
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
-from sceneopt.frontend.association import centre_radius, component_poses, component_sigmas
+from sceneopt.frontend.association import centre_radius, component_poses, component_sigmas, widened_gate
 from sceneopt.frontend.symmetric_distance import symmetric_distance
 from sceneopt.problem import SceneDetection
 
@@ -48,7 +48,13 @@ _HYP_CHUNK = 4096
 @dataclass(frozen=True)
 class RansacOptions:
     """threshold: metres (mean symmetric corner distance), widened per match to gate_sigmas x the
-    combined RMS corner uncertainty of its two components (0 disables). min_inliers: per view pair
+    combined RMS corner uncertainty of its two components (0 disables), but never beyond max_gate
+    (metres). Why the cap: a relative camera pose voted for by matches that agree only to within D
+    is itself known only to within about D, and every fused pose it places moves by as much; with
+    broad distributions (RGB only: RMS corner σ ~0.4 m) an uncapped gate is wider than the scene,
+    so any three detections "agree" and wrong cameras get linked. 0.03 m is the world-frame
+    agreement threshold that ``initialize_unknown_cameras`` uses after chaining (1.5 x 0.02 m): a
+    match is an inlier only when it would also agree there. min_inliers: per view pair
     (3, CosyPose); min_inliers_with_prior: when both views have a camera prior. max_hypotheses per view pair;
     n_exact: hypotheses re-scored with the exact one-to-one matching; seed: for the subset.
     max_neighbours: views each view is matched with (its best-sharing ones, see ``select_pairs``);
@@ -56,6 +62,7 @@ class RansacOptions:
 
     threshold: float = 0.02
     gate_sigmas: float = 2.5
+    max_gate: float = 0.03
     min_inliers: int = 3
     min_inliers_with_prior: int = 1
     max_hypotheses: int = 30000
@@ -64,6 +71,10 @@ class RansacOptions:
     max_neighbours: int | None = 8
 
     def __post_init__(self) -> None:
+        if not self.max_gate >= self.threshold:
+            raise InputError(
+                f"expected max_gate >= threshold ({self.threshold}), got {self.max_gate!r}", field="max_gate"
+            )
         k = self.max_neighbours
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
             raise InputError(f"expected a positive integer or None, got {k!r}", field="max_neighbours")
@@ -121,6 +132,27 @@ def _candidates(dets: Sequence[SceneDetection], corners: Mapping[int, np.ndarray
     return _Candidates(
         np.array(det), np.array(label), T, np.concatenate(centres), np.concatenate(sigmas), invert_pose(T)
     )
+
+
+def match_gates(sig_a: np.ndarray, sig_b: np.ndarray, options: RansacOptions) -> np.ndarray:
+    """Inlier thresholds (m) of matches whose components have RMS corner uncertainties σ_a, σ_b."""
+    return widened_gate(sig_a, sig_b, options.threshold, options.gate_sigmas, options.max_gate)
+
+
+def _one_to_one_bound(hs: np.ndarray, da: np.ndarray, db: np.ndarray, n_h: int) -> np.ndarray:
+    """(n_h,) upper bound of the one-to-one inlier count of each hypothesis from its (hypothesis,
+    detection a, detection b) pairs: the distinct detections on the side with fewer."""
+    if len(hs) == 0:
+        return np.zeros(n_h, dtype=np.int64)
+    big = int(max(da.max(), db.max())) + 1
+    count_a = np.bincount(np.unique(hs * big + da) // big, minlength=n_h)
+    count_b = np.bincount(np.unique(hs * big + db) // big, minlength=n_h)
+    return np.minimum(count_a, count_b)
+
+
+def _reachable(hs: np.ndarray, da: np.ndarray, db: np.ndarray, n_h: int, min_inl: int) -> np.ndarray:
+    """(len(hs),) True for the pairs of hypotheses that may still reach ``min_inl`` inliers."""
+    return (_one_to_one_bound(hs, da, db, n_h) >= min_inl)[hs]
 
 
 def _greedy_one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list[tuple[int, int, float]]:
@@ -194,9 +226,7 @@ def _ransac_candidates(
 
     radius = {int(lab): centre_radius(corners[int(lab)], symmetries[int(lab)]) for lab in np.unique(ca.label)}
     slack = np.array([radius.get(int(lab), 0.0) for lab in ca.label[ma]])
-    gate = np.maximum(
-        options.threshold, options.gate_sigmas * np.sqrt(ca.sigma[ma] ** 2 + cb.sigma[mb] ** 2)
-    )  # (n_m,)
+    gate = match_gates(ca.sigma[ma], cb.sigma[mb], options)  # (n_m,)
     # Screening: (hypothesis, match) pairs whose centre lower bound is within the threshold.
     hs, ms = [], []
     for start in range(0, len(H), _HYP_CHUNK):
@@ -207,6 +237,11 @@ def _ransac_candidates(
         hs.append(h + start)
         ms.append(m)
     hs, ms = np.concatenate(hs), np.concatenate(ms)
+    # The bound on the work where no hypothesis can find support: a hypothesis whose screened
+    # matches name fewer than min_inl distinct detections on either side can never link the pair,
+    # so its exact distances are not computed; when none is left, the pair costs only the screening.
+    keep = _reachable(hs, ca.det[ma[ms]], cb.det[mb[ms]], len(H), min_inl)
+    hs, ms = hs[keep], ms[keep]
     if len(hs) == 0:
         return None
     dist = np.full(len(hs), np.inf)
@@ -220,14 +255,8 @@ def _ransac_candidates(
     hs, da, db, dist = hs[inl], ca.det[ma[ms[inl]]], cb.det[mb[ms[inl]]], dist[inl]
     if len(hs) == 0:
         return None
-    # Upper bound of the one-to-one count per hypothesis: distinct detections on the smaller side.
     n_h = len(H)
-    big = int(max(da.max(), db.max())) + 1
-    ua = np.unique(hs * big + da)
-    ub = np.unique(hs * big + db)
-    count_a = np.bincount(ua // big, minlength=n_h)
-    count_b = np.bincount(ub // big, minlength=n_h)
-    upper = np.minimum(count_a, count_b)
+    upper = _one_to_one_bound(hs, da, db, n_h)
     dsum = np.bincount(hs, weights=dist, minlength=n_h)
     order = np.lexsort((dsum, -upper))[: options.n_exact]
     best_key, best = None, None

@@ -288,7 +288,10 @@ def _solve_gtsam(
     options: SceneSolverOptions,
     history: list[SolverStep],
     modes: dict[int, int] | None = None,
+    notes: list[str] | None = None,
 ):
+    """gtsam's LM on the native factors; with ``notes``, a linear system gtsam cannot solve ends the
+    iterations at the last good iterate with a note (without, it raises)."""
     graph = _nonlinear_graph(layout, state, method, options, modes)
     values = state.values()
     params = gtsam.LevenbergMarquardtParams()
@@ -299,7 +302,19 @@ def _solve_gtsam(
     err = optimizer.error()
     it = 0
     for it in range(1, options.max_iterations + 1):
-        optimizer.iterate()
+        try:
+            optimizer.iterate()
+        except RuntimeError as exc:
+            # An under-determined system (gtsam's IndeterminateSystem: e.g. RGB-only components
+            # whose depth information is numerically zero): the solve stops at the last good
+            # iterate and says so, instead of ending the run.
+            if notes is None:
+                raise
+            notes.append(
+                f"{method} solve stopped at iteration {it}: gtsam could not solve the linear system "
+                f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); the last iterate is kept"
+            )
+            break
         new = optimizer.error()
         if options.record_iterations:
             state.from_values(optimizer.values())
@@ -313,7 +328,9 @@ def _solve_gtsam(
     return float(graph.error(result)), it, lambda: gtsam.Marginals(graph, result)
 
 
-def _hybrid_modes(layout: GraphLayout, state: _State, options: SceneSolverOptions) -> dict[int, int]:
+def _hybrid_modes(
+    layout: GraphLayout, state: _State, options: SceneSolverOptions, notes: list[str]
+) -> dict[int, int]:
     p = layout.problem
     by_object: dict[int, list[int]] = {}
     for n, row in enumerate(layout.rows):
@@ -327,14 +344,26 @@ def _hybrid_modes(layout: GraphLayout, state: _State, options: SceneSolverOption
             aligned_mixture(layout.rows[n].mixture, c, state.objs[o], sym, pts)
             for n, c in zip(ns, cams, strict=True)
         ]
-        chosen, T = hybrid_object_modes(
-            mixes,
-            cams,
-            state.objs[o],
-            f"object {o} (obj_id {label})",
-            options.max_hybrid_modes,
-            options.hybrid_iterations,
-        )
+        try:
+            chosen, T = hybrid_object_modes(
+                mixes,
+                cams,
+                state.objs[o],
+                f"object {o} (obj_id {label})",
+                options.max_hybrid_modes,
+                options.hybrid_iterations,
+            )
+        except RuntimeError as exc:
+            # gtsam's IndeterminateSystem (and its other numerical failures) on this object's
+            # system: an outcome for this object, not a failure of the scene. Its detections keep
+            # their top components and the object its current pose; the support policy then decides
+            # per view whether that pose is reported.
+            notes.append(
+                f"object {o} (obj_id {label}): hybrid mode search failed on an under-determined or "
+                f"singular system ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); "
+                "top components kept"
+            )
+            chosen, T = tuple(top_component(layout.rows[n].mixture) for n in ns), state.objs[o]
         modes.update(zip(ns, chosen, strict=True))
         state.objs[o] = T
     return modes
@@ -376,10 +405,11 @@ def solve_scene(
         )
     selected = None
     tally = NonFiniteTally()
+    notes: list[str] = []
     if method in ("max-sum", "max") and opt.backend == "vectorized":
         _, final_error, _, marginals = _solve_vectorized(layout, state, method, opt, history, terms, tally)
     elif method in ("max-sum", "max", "robust-gaussian"):
-        final_error, _, marginals = _solve_gtsam(layout, state, method, opt, history)
+        final_error, _, marginals = _solve_gtsam(layout, state, method, opt, history, notes=notes)
         if method == "robust-gaussian":
             selected = [top_component(r.mixture) for r in layout.rows]
     else:
@@ -388,22 +418,22 @@ def solve_scene(
         # descent as in DC-SAM; one round when every camera is fixed).
         modes: dict[int, int] | None = None
         for _ in range(opt.hybrid_rounds if state.var_cams else 1):
-            new_modes = _hybrid_modes(layout, state, opt)
+            new_modes = _hybrid_modes(layout, state, opt, notes)
             if new_modes == modes:
                 break
             modes = new_modes
             if opt.record_iterations:
                 history.append(state.step(len(history), mixture_error()))
-            final_error, _, marginals = _solve_gtsam(layout, state, method, opt, history, modes)
+            final_error, _, marginals = _solve_gtsam(layout, state, method, opt, history, modes, notes)
         selected = [modes[n] for n in range(len(layout.rows))]
     if not opt.record_iterations:
         history.append(state.step(len(history), final_error))
     X = state.stacked()
     post = evaluate_terms(terms, X[:nc], X[nc:], "max-sum", False)
-    notes: list[str] = []
     covs: dict[int, np.ndarray | None] = {}
     if opt.compute_covariances:
-        covs, notes = marginal_covariances(marginals, state.keys)
+        covs, cov_notes = marginal_covariances(marginals, state.keys)
+        notes += cov_notes
     else:
         notes.append("covariances not computed (compute_covariances=False)")
     notes += nonfinite_notes(post, [r.detection.index for r in layout.rows], tally)

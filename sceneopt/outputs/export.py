@@ -3,9 +3,12 @@
 ``scene.json`` holds every field of :class:`~sceneopt.scene.SceneEstimate` (poses, covariances,
 supports with component posteriors, the solver history); floats are written with Python's
 round-trip repr, so a loaded estimate is bit-identical, and NaN/None become ``null``. Writes are
-atomic. ``scene_to_pose_estimates`` turns a scene into BOP rows: every object in every view of
-its group where it projects into the image, ``T_cam_obj = T_world_cam⁻¹ T_world_obj``, so that
-``eprogdr eval`` scores multi-view results exactly like single-view ones.
+atomic. ``scene_to_pose_estimates`` turns a scene into BOP rows, by the support policy's rule
+(``sceneopt.frontend.support``): a fused object in every view of its group where it projects into the
+image (except where its own detection dissents), ``T_cam_obj =
+T_world_cam⁻¹ T_world_obj``; in a view whose detection dissents, and in every view of an object that
+is not fused, the detection's own single-view estimate at its ``own_score``. ``eprogdr eval`` scores
+multi-view results exactly like single-view ones.
 """
 
 from __future__ import annotations
@@ -26,7 +29,9 @@ from sceneopt.problem import SceneProblem
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
 FORMAT = "sceneopt.scene"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Version 1 had no per-view agreement: its objects read as fused and supported by every member.
+READ_VERSIONS = (1, 2)
 
 
 def _num(x: float) -> float | None:
@@ -55,12 +60,18 @@ def estimate_to_json(est: SceneEstimate) -> dict[str, Any]:
                 "view_group": int(o.view_group),
                 "T_world_obj": _mat(o.T_world_obj),
                 "covariance": _mat(o.covariance),
+                "fused": bool(o.fused),
+                "supporting_views": [int(v) for v in o.supporting_views],
+                "dissenting_views": [int(v) for v in o.dissenting_views],
                 "support": [
                     {
                         "detection_index": int(s.detection_index),
                         "view_id": int(s.view_id),
                         "component_posteriors": [float(p) for p in s.component_posteriors],
                         "selected_component": int(s.selected_component),
+                        "supports": bool(s.supports),
+                        "agreement": None if s.agreement is None else _num(s.agreement),
+                        "own_score": None if s.own_score is None else _num(s.own_score),
                     }
                     for s in o.support
                 ],
@@ -145,6 +156,21 @@ class _Reader:
             )
         return T
 
+    def boolean(self, obj: Any, key: str, where: str, default: bool | None) -> bool:
+        """``obj[key]`` as a bool; ``default`` when the key is absent (None: required)."""
+        if default is not None and isinstance(obj, dict) and key not in obj:
+            return default
+        value = self.get(obj, key, where)
+        if not isinstance(value, bool):
+            raise self.fail(f"{where}.{key}", f"expected true or false, got {value!r}")
+        return value
+
+    def optional_number(self, obj: Any, key: str, where: str) -> float | None:
+        """``obj[key]`` as a number, None when absent or null (version-1 files have none)."""
+        if not isinstance(obj, dict) or obj.get(key) is None:
+            return None
+        return self.number(obj[key], f"{where}.{key}")
+
     def ints(self, value: Any, where: str) -> tuple[int, ...]:
         if not isinstance(value, list):
             raise self.fail(where, f"expected a list of integers, got {value!r}")
@@ -169,6 +195,9 @@ def _estimate_from_json(r: _Reader, d: Any, where: str) -> SceneEstimate:
                     r.get(s, "selected_component", f"{w}.support[{j}]"),
                     f"{w}.support[{j}].selected_component",
                 ),
+                supports=r.boolean(s, "supports", f"{w}.support[{j}]", True),
+                agreement=r.optional_number(s, "agreement", f"{w}.support[{j}]"),
+                own_score=r.optional_number(s, "own_score", f"{w}.support[{j}]"),
             )
             for j, s in enumerate(r.get(o, "support", w))
         )
@@ -181,6 +210,7 @@ def _estimate_from_json(r: _Reader, d: Any, where: str) -> SceneEstimate:
                 score=r.number(r.get(o, "score", w), f"{w}.score", allow_null=True),
                 support=support,
                 view_group=r.integer(r.get(o, "view_group", w), f"{w}.view_group"),
+                fused=r.boolean(o, "fused", w, True),
             )
         )
     cameras = []
@@ -240,9 +270,10 @@ def load_scene_json(path: str | Path) -> list[SceneEstimate]:
     r = _Reader(path)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise r.fail("format", f"expected {FORMAT!r}")
-    if doc.get("format_version") != FORMAT_VERSION:
+    if doc.get("format_version") not in READ_VERSIONS:
         raise r.fail(
-            "format_version", f"unsupported {doc.get('format_version')!r}, expected {FORMAT_VERSION}"
+            "format_version",
+            f"unsupported {doc.get('format_version')!r}, expected one of {list(READ_VERSIONS)}",
         )
     scenes = r.get(doc, "scenes", "")
     if not isinstance(scenes, list):
@@ -262,23 +293,41 @@ def projects_into_image(T_cam_obj: np.ndarray, K: np.ndarray, width: int, height
 def scene_to_pose_estimates(
     estimate: SceneEstimate, problem: SceneProblem, time: float = -1.0
 ) -> list[PoseEstimate]:
-    """Every object reprojected into every view of its group where it projects into the image.
+    """The BOP rows of a scene (see the module docstring).
 
-    Score: the object's score (objects supported by more views rank higher within an image).
+    A fused object goes into every view of its group where it projects into the image (the views
+    that did not detect it included), at the object's score (objects
+    supported by more views rank higher within an image). Views that keep their own estimate
+    (``DetectionSupport.keeps_own``), and every view of an object that is not fused, get the
+    detection's own single-view estimate at its ``own_score``.
     time: seconds per image written in every row (BOP: the same for all rows of an image).
     """
     views = {v.view_id: v for v in problem.views}
     cams = {c.view_id: c for c in estimate.cameras}
+    dets = {d.index: d for d in problem.detections}
     out = []
     for obj in estimate.objects:
-        group = estimate.view_groups[obj.view_group] if obj.view_group < len(estimate.view_groups) else ()
-        score = obj.score if math.isfinite(obj.score) else 0.0
-        for vid in sorted(group):
-            if vid not in cams or vid not in views:
-                continue
-            view = views[vid]
-            T_cam_obj = invert_pose(cams[vid].T_world_cam) @ obj.T_world_obj
-            if not projects_into_image(T_cam_obj, view.K, view.width, view.height):
-                continue
-            out.append(PoseEstimate(problem.scene_id, vid, obj.obj_id, float(score), T_cam_obj, float(time)))
+        own = [s for s in obj.support if s.keeps_own or not obj.fused]
+        own_views = {s.view_id for s in own}
+        if obj.fused:
+            group = estimate.view_groups[obj.view_group] if obj.view_group < len(estimate.view_groups) else ()
+            score = obj.score if math.isfinite(obj.score) else 0.0
+            for vid in sorted(group):
+                if vid not in cams or vid not in views or vid in own_views:
+                    continue
+                view = views[vid]
+                T_cam_obj = invert_pose(cams[vid].T_world_cam) @ obj.T_world_obj
+                if not projects_into_image(T_cam_obj, view.K, view.width, view.height):
+                    continue
+                out.append(
+                    PoseEstimate(problem.scene_id, vid, obj.obj_id, float(score), T_cam_obj, float(time))
+                )
+        for s in own:
+            det = dets[s.detection_index]
+            score = s.own_score if s.own_score is not None and math.isfinite(s.own_score) else det.score
+            out.append(
+                PoseEstimate(
+                    problem.scene_id, s.view_id, det.obj_id, float(score), det.own_estimate, float(time)
+                )
+            )
     return out

@@ -26,13 +26,27 @@ def print_summary(
     table = Table(title="sceneopt: scenes")
     # Short headers: the table must fit an 80-column terminal; the caption spells them out.
     table.caption = (
-        "dets: detections (one per distribution, outliers included); kept/drop: fused objects kept "
-        "and dropped by the support policy; groups: view groups; skipped: views without detections; "
+        "dets: detections (one per distribution, outliers included); fused: objects fused; unfused: "
+        "objects too few views support (each view keeps its own estimate); own: detections of fused "
+        "objects whose view dissents and keeps its own estimate; groups: view groups; "
+        "skipped: views without detections; "
         "-/+: detections detached/attached by re-association; error: the factor graph's final error "
         "(½ Σ squared whitened residuals; a fit measure within one scene, lower is better); "
         "s: seconds (build + solve)"
     )
-    for col in ("scene", "views", "dets", "kept", "drop", "groups", "skipped", "-/+", "error", "s"):
+    for col in (
+        "scene",
+        "views",
+        "dets",
+        "fused",
+        "unfused",
+        "own",
+        "groups",
+        "skipped",
+        "-/+",
+        "error",
+        "s",
+    ):
         table.add_column(col, justify="right", no_wrap=True)
     for s in solved:
         r, e = s.report, s.estimate
@@ -40,8 +54,9 @@ def print_summary(
             str(r.scene_id),
             str(r.n_views),
             str(r.n_detections),
-            str(len(e.objects)),
-            str(len(r.dropped)),
+            str(r.fused),
+            str(len(r.unfused)),
+            str(r.dissents),
             str(len(e.view_groups)),
             ",".join(map(str, r.skipped_views)) or "-",
             f"-{r.detached}/+{r.attached}",
@@ -54,12 +69,16 @@ def print_summary(
             console.print(f"note: {msg}", style="yellow", markup=False, highlight=False)
     for msg in notes:
         console.print(f"note: {msg}", style="yellow", markup=False, highlight=False)
-    kept = sum(len(s.estimate.objects) for s in solved)
-    dropped = [(s.report.scene_id, d) for s in solved for d in s.report.dropped]
-    line = f"kept {kept} objects"
-    if dropped:
-        line += f", dropped {len(dropped)} seen in too few views (--min-views): " + "; ".join(
-            f"scene {sid} obj_id {d.obj_id} ({d.n_views} view, score {d.score:.2f})" for sid, d in dropped
+    fused = sum(s.report.fused for s in solved)
+    unfused = sum(len(s.report.unfused) for s in solved)
+    dissents = sum(s.report.dissents for s in solved)
+    line = f"fused {fused} objects"
+    if dissents:
+        line += f" ({dissents} dissenting views keep their own estimate)"
+    if unfused:
+        line += (
+            f"; {unfused} objects not fused (fewer views than --min-views support them): their views "
+            "keep their own estimates"
         )
     console.print(line, markup=False, highlight=False)
     if files is None:

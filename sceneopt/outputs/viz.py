@@ -262,6 +262,8 @@ def log_scene(
             half, center = np.full(3, 0.02), np.zeros(3)
         ellipsoid = None
         label = f"obj {est.obj_id} #{est.object_index} ({est.score:.2f})"
+        # Which views the fused pose stands for (the support policy): said on the drawn label.
+        label += f" views {list(est.supporting_views)}" if est.fused else " not fused: views keep their own"
         if est.covariance is not None:
             halves, quat, mag = visible_ellipsoid(
                 np.asarray(est.covariance)[3:, 3:], options.ellipsoid_sigma, options.ellipsoid_min_size
@@ -342,11 +344,14 @@ def _summary_markdown(estimate: SceneEstimate) -> str:
     lines = [
         f"# Scene {estimate.scene_id} ({estimate.method})",
         "",
-        "| object | label | score | detections |",
-        "| --- | --- | --- | --- |",
+        "| object | label | score | detections | fused | supporting views | dissenting views |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for o in estimate.objects:
-        lines.append(f"| {o.object_index} | {o.obj_id} | {o.score:.3f} | {len(o.support)} |")
+        lines.append(
+            f"| {o.object_index} | {o.obj_id} | {o.score:.3f} | {len(o.support)} | "
+            f"{'yes' if o.fused else 'no'} | {list(o.supporting_views)} | {list(o.dissenting_views)} |"
+        )
     lines += ["", f"view groups: {[list(g) for g in estimate.view_groups]}"]
     if estimate.skipped_views:
         lines.append(f"skipped views (no detections): {list(estimate.skipped_views)}")
@@ -464,9 +469,7 @@ def save_scenes_rrd(
     for problem, estimate in scenes:
         gt = None if ground_truth is None else ground_truth.get(problem.scene_id)
         bx = None if boxes is None else boxes.get(problem.scene_id, [])
-        got = log_scene(
-            rec, problem, estimate, models=models, options=options, ground_truth=gt, boxes=bx
-        )
+        got = log_scene(rec, problem, estimate, models=models, options=options, ground_truth=gt, boxes=bx)
         if notes is not None:
             notes.extend(got)
     rec.flush()
