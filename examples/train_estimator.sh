@@ -6,8 +6,8 @@
 # CONFIG: a training config (configs/demo.yaml for the demo model, configs/tiny.yaml for a smoke run);
 # DATASET: a BOP dataset with a train_pbr split (e.g. made by `eprogdr synth DATASET --split train_pbr ...`);
 # RUN_DIR: receives the run folders (resumed if they exist); OUT_CKPT: the exported model.
-# FINETUNE_CONFIG (the demo model: configs/demo_finetune.yaml): phase 1 runs a second cycle with it from
-# the first one's last.pt (RUN_DIR/phase1b), and phase 2 uses it too.
+# FINETUNE_CONFIG (optional; the demo model has none): phase 1 runs a second cycle with it from the first
+# one's last.pt (RUN_DIR/phase1b), and phase 2 uses it too.
 # Multi-process: prefix the train commands with `torchrun --nproc_per_node N -m eprogdr.cli` (docs/training.md).
 set -euo pipefail
 if [ $# -ne 4 ] && [ $# -ne 5 ]; then

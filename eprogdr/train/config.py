@@ -71,8 +71,8 @@ translation term (1.0) on the differentiable Gauss-Newton step; Patch-PnP's loss
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Ranger (timm ``lookahead_radamw``: RAdam with decoupled weight decay + Lookahead) with GDRNPP's
-    flat-and-anneal schedule. GDRNPP's Ranger also centralises gradients, which timm's does not.
+    """The optimizer's settings (the optimizer is ``PhaseConfig.optimizer``; GDRNPP's Ranger by default,
+    which in GDRNPP also centralises gradients, timm's does not) and GDRNPP's flat-and-anneal schedule.
 
     The learning rate rises linearly from ``warmup_factor``·lr over ``warmup_steps``, stays flat until
     ``anneal_point``·max_steps, then follows a cosine to 0 at ``max_steps``.
