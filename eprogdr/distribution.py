@@ -69,7 +69,7 @@ class PoseDistribution:
         samples: (K, 4, 4) pose samples ``T_cam_obj`` (float32 or float64).
         log_weights: (K,) normalised log importance weights (logsumexp = 0).
         log_density: (K,) log posterior density at each sample w.r.t. Haar(SO(3)) x Lebesgue(R^3).
-        cost_at_mode: PnP cost at the mode.
+        cost_at_mode: the cost at the mode: PnP cost plus the priors' terms (depth range, depth measurement).
     """
 
     obj_id: int
