@@ -8,7 +8,8 @@ import pytest
 
 from eprogdr.detector.config import load_detector_config
 from eprogdr.errors import InputError
-from eprogdr.train.config import RANGER, config_from_mapping, load_config
+from eprogdr.train.config import config_from_mapping, load_config
+from eprogdr.train.run import RANGER
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -11,7 +11,6 @@ import sys
 
 import numpy as np
 import pytest
-import timm.optim
 import torch
 import yaml
 from torch.utils.data import default_collate
@@ -24,8 +23,9 @@ from eprogdr.net.model import EProGDR
 from eprogdr.pnp.layer import EProPnP
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.train.checkpoint import FORMAT, load_checkpoint, save_checkpoint
-from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, RANGER, load_config
+from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, load_config
 from eprogdr.train.losses import total_loss
+from eprogdr.train.run import RANGER, create_optimizer
 from eprogdr.train.sampler import GlobalBatchSampler
 from eprogdr.train.schedule import lr_factor
 from eprogdr.train.trainer import NET_INPUTS, crop_bounds, object_tensors, set_trainable, train
@@ -98,8 +98,8 @@ def test_a_few_steps_reduce_the_loss_on_a_fixed_batch(fixed_batch, phase):
 
 
 def _region_ce_after(fixed_batch, optimizer: str, head_init: str, steps: int) -> float:
-    """Region cross-entropy on the fixed batch after ``steps`` phase-1 steps of ``optimizer`` (timm name,
-    Ranger's betas and eps for Ranger as the trainer sets them) from a head initialised ``head_init``."""
+    """Region cross-entropy on the fixed batch after ``steps`` phase-1 steps of ``optimizer`` (a timm name,
+    built as the trainer builds it) from a head initialised ``head_init``."""
     cfg, geoms, obj_ids, batch = fixed_batch
     torch.manual_seed(0)
     net = dataclasses.replace(cfg.network, head_init=head_init)
@@ -108,8 +108,7 @@ def _region_ce_after(fixed_batch, optimizer: str, head_init: str, steps: int) ->
     )
     set_trainable(model, 1)
     objects = object_tensors(geoms, obj_ids, torch.device("cpu"))
-    extra = {"betas": (0.95, 0.999), "eps": 1e-5} if optimizer == RANGER else {}
-    opt = timm.optim.create_optimizer_v2(model, optimizer, lr=1e-3, weight_decay=0.01, **extra)
+    opt = create_optimizer(model, optimizer, lr=1e-3, weight_decay=0.01)
     for _ in range(steps):
         out = model(**{k: batch[k] for k in NET_INPUTS})
         loss, terms = total_loss(PHASE1_LOSSES, out, batch, objects)

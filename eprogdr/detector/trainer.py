@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import timm.optim
 import torch
 from torch.nn.parallel import DistributedDataParallel
 
@@ -30,7 +29,7 @@ from eprogdr.errors import InputError
 from eprogdr.train.checkpoint import load_checkpoint, load_weights
 from eprogdr.train.distributed import DistInfo, init_distributed, shutdown
 from eprogdr.train.holdout import evenly_spaced, held_out_scenes
-from eprogdr.train.run import OnLog, TrainingRun, open_run_dir, optimizer_step, to_device
+from eprogdr.train.run import OnLog, TrainingRun, create_optimizer, open_run_dir, optimizer_step, to_device
 from eprogdr.train.schedule import lr_factor
 
 VAL_BATCH = 8
@@ -166,12 +165,7 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
-    try:
-        optimizer = timm.optim.create_optimizer_v2(
-            params, config.optimizer, lr=config.optim.lr, weight_decay=config.optim.weight_decay
-        )
-    except (AssertionError, ValueError, KeyError) as e:
-        raise InputError(f"timm has no optimizer {config.optimizer!r} ({e})", field="optimizer") from None
+    optimizer = create_optimizer(params, config.optimizer, config.optim.lr, config.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda k: lr_factor(k, config.max_steps, config.optim)
     )

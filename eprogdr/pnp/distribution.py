@@ -338,8 +338,11 @@ def sample_posterior(
     """
     x3d, x2d, w2d, K, bounds = _working_inputs(x3d, x2d, w2d, K, bounds, n_train_points)
     num_samples = _check_sample_memory(num_samples, x3d.shape[0], options.amis, x3d.device)
-    for name, prior in (("depth_prior", depth_prior), ("depth_range", depth_range)):
-        n = None if prior is None else next(iter(vars(prior).values())).shape[0]
+    counts = {
+        "depth_prior": None if depth_prior is None else depth_prior.z.shape[0],
+        "depth_range": None if depth_range is None else depth_range.z_min.shape[0],
+    }
+    for name, n in counts.items():
         if n is not None and n != x3d.shape[0]:
             raise InputError(f"expected one depth per RoI ({x3d.shape[0]}), got {n}", field=name)
     sol = _solve_mode(x3d, x2d, w2d, K, bounds, options, candidates)

@@ -86,10 +86,6 @@ class OptimConfig:
     grad_clip: float = 10.0
 
 
-RANGER = "lookahead_radamw"
-"""GDRNPP's optimizer, Ranger (timm: RAdam with decoupled weight decay + Lookahead)."""
-
-
 @dataclass(frozen=True)
 class PhaseConfig:
     """One training phase. ``batch_size`` is the global batch (split over processes); ``patience``: stop
@@ -97,7 +93,7 @@ class PhaseConfig:
     name (``timm.optim.create_optimizer_v2``); GDRNPP's Ranger by default, ``adamw`` for the CPU recipe
     (``docs/training.md``: RAdam's rectification and Lookahead cut the first few hundred steps' progress)."""
 
-    optimizer: str = RANGER
+    optimizer: str = "lookahead_radamw"
     batch_size: int = 48
     max_steps: int = 10000
     optim: OptimConfig = OptimConfig()

@@ -88,6 +88,25 @@ class RunLogs:
         self.tb.close()
 
 
+RANGER = "lookahead_radamw"
+"""GDRNPP's optimizer, Ranger (timm: RAdam with decoupled weight decay + Lookahead)."""
+
+
+def create_optimizer(
+    params, name: str, lr: float, weight_decay: float, field: str = "optimizer"
+) -> torch.optim.Optimizer:
+    """``timm.optim.create_optimizer_v2`` of ``params`` (a module: timm keeps weight decay off its norms,
+    biases and layer scales), with GDRNPP's betas (0.95, 0.999) and eps 1e-5 for Ranger and timm's
+    defaults otherwise; InputError naming ``field`` for a name timm does not know."""
+    import timm.optim
+
+    extra = {"betas": (0.95, 0.999), "eps": 1e-5} if name == RANGER else {}
+    try:
+        return timm.optim.create_optimizer_v2(params, name, lr=lr, weight_decay=weight_decay, **extra)
+    except (AssertionError, ValueError, KeyError) as e:
+        raise InputError(f"timm has no optimizer {name!r} ({e})", field=field) from None
+
+
 def optimizer_step(
     loss: torch.Tensor,
     params: list[torch.nn.Parameter],

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import timm.optim
 import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
@@ -32,11 +31,11 @@ from eprogdr.pnp.layer import EProPnP, EProPnPOptions
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.pnp.solve import solve_pnp
 from eprogdr.train.checkpoint import load_checkpoint
-from eprogdr.train.config import RANGER, PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
+from eprogdr.train.config import PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
 from eprogdr.train.distributed import DistInfo, all_reduce_mean, init_distributed, shutdown
 from eprogdr.train.holdout import evenly_spaced, held_out_scenes
 from eprogdr.train.losses import ObjectTensors, total_loss
-from eprogdr.train.run import OnLog, TrainingRun, open_run_dir, optimizer_step, to_device
+from eprogdr.train.run import OnLog, TrainingRun, create_optimizer, open_run_dir, optimizer_step, to_device
 from eprogdr.train.schedule import lr_factor
 
 NET_INPUTS = ("roi_img", "class_index", "coord2d", "x2d", "center", "box_wh", "zoom", "scale", "K")
@@ -236,19 +235,12 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     set_trainable(model, phase)
     epro = EProPnP(EProPnPOptions()).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
-    # Ranger as in GDRNPP (RAdam + Lookahead α 0.5, k 6, betas (0.95, 0.999), eps 1e-5) with *decoupled*
-    # weight decay, and none on norms, biases and ConvNeXt's layer scales (timm's 1-D parameter groups):
-    # coupled L2 at 0.01 drove every layer scale of a from-scratch ConvNeXt to 0, turning its blocks off.
-    # Other optimizers take timm's defaults for their betas and eps.
-    ranger = {"betas": (0.95, 0.999), "eps": 1e-5} if pcfg.optimizer == RANGER else {}
-    try:
-        optimizer = timm.optim.create_optimizer_v2(
-            model, pcfg.optimizer, lr=pcfg.optim.lr, weight_decay=pcfg.optim.weight_decay, **ranger
-        )
-    except (AssertionError, ValueError, KeyError) as e:
-        raise InputError(
-            f"timm has no optimizer {pcfg.optimizer!r} ({e})", field=f"phase{phase}.optimizer"
-        ) from None
+    # The module, not its parameters: *decoupled* weight decay, and none on norms, biases and ConvNeXt's
+    # layer scales (timm's 1-D parameter groups): coupled L2 at 0.01 drove every layer scale of a
+    # from-scratch ConvNeXt to 0, turning its blocks off.
+    optimizer = create_optimizer(
+        model, pcfg.optimizer, pcfg.optim.lr, pcfg.optim.weight_decay, field=f"phase{phase}.optimizer"
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, pcfg.max_steps, pcfg.optim)
     )
