@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO := demo_out
 
-.PHONY: demo test lint clean
+.PHONY: demo test test-all lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,7 +17,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	bash examples/demo.sh $(DEMO)
 
+# The default suite (minutes): everything but the tests marked slow.
 test: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+# Everything, the slow tests included (whole commands, scripts and documents as written; CI runs this).
+test-all: $(STAMP)
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)

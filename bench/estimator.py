@@ -39,13 +39,13 @@ from scipy.stats import chi2
 from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.bop.results import PoseEstimate
 from eprogdr.bop.symmetry import symmetry_transforms
+from eprogdr.checkpoints.io import load_checkpoint
 from eprogdr.estimator import Estimator, EstimatorOptions, resolve_checkpoint
 from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_detections
 from eprogdr.geometry import invert_pose, se3_log
 from eprogdr.metrics.evaluate import evaluate
 from eprogdr.metrics.pose_errors import add, adi, mssd
 from eprogdr.pnp.distribution import hdr_levels
-from eprogdr.train.checkpoint import load_checkpoint
 
 TARGET_AR_MSSD_MSPD = 0.60
 TARGET_ADD_S = 0.60

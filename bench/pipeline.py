@@ -13,14 +13,14 @@ setting (``on``: depth refinement where the image has depth; ``off``: RGB only),
 of ``sceneopt run`` are timed: detect, estimate (one batched ``Estimator.predict`` per image), optimize
 with known and with unknown cameras (``sceneopt.optimize``: association or RANSAC, max-sum mixture
 factors, re-association, the per-view agreement policy). Scores (``eprogdr.metrics``, pooled over every
-target of the scenes run): BOP19 AR and AR(MSSD, MSPD), the mean of AR_MSSD and AR_MSPD (issue 16's
+target of the scenes run): BOP19 AR and AR(MSSD, MSPD), the mean of AR_MSSD and AR_MSPD (the fusion floor's
 measure), of the single views (each distribution's mode in its own image) and of the fused scene's
 ``results.csv`` rows (``scene_to_pose_estimates``).
 
 ``--cache DIR`` keeps each (estimator file, box source, depth, scene)'s detections' distributions as a
 distribution file, keyed by the sha256 of the estimator (and detector) checkpoint, so re-running the
 fusion after a change to ``sceneopt`` does not re-run the network, and a new checkpoint is estimated
-afresh. Targets (issue 16): fused AR >= single-view AR - 0.005 in every cell, on both measures; no
+afresh. Targets (the fusion floor): fused AR >= single-view AR - 0.005 in every cell, on both measures; no
 5-view scene with unknown cameras over 30 s (the worst is printed); detector recall >= 0.90; a 5-view
 scene (detect + estimate + optimize, known cameras) <= 10 s.
 """
@@ -28,7 +28,6 @@ scene (detect + estimate + optimize, known cameras) <= 10 s.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import time
@@ -46,6 +45,7 @@ from eprogdr.bop.dataset import BopDataset  # noqa: E402
 from eprogdr.bop.records import ImageRecord  # noqa: E402
 from eprogdr.bop.results import PoseEstimate  # noqa: E402
 from eprogdr.distribution import load_distributions, save_distributions  # noqa: E402
+from eprogdr.hashing import sha256_file  # noqa: E402
 from eprogdr.metrics.evaluate import evaluate  # noqa: E402
 from sceneopt.inputs.images import load_image_set  # noqa: E402
 from sceneopt.outputs.export import scene_to_pose_estimates  # noqa: E402
@@ -63,7 +63,7 @@ from sceneopt.runner import (  # noqa: E402
 
 CAMERAS = ("known", "unknown")
 DEPTHS = ("on", "off")
-#: Issue 16: fusing may cost at most this much AR against the single views, in every cell.
+#: The fusion floor: fusing may cost at most this much AR against the single views, in every cell.
 TARGET_FLOOR = 0.005
 TARGET_UNKNOWN_S = 30.0
 TARGET_SCENE_S = 10.0
@@ -91,7 +91,7 @@ class ScenesOf:
 
 
 def _sha(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    return sha256_file(path)[:12]
 
 
 def scene_distributions(source, depth, sid, images, est, det, models, args, key) -> tuple:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import typer
 
+from eprogdr import __version__
+from eprogdr.cli_support import version_option
 from eprogdr.detector.cli import detect_command, train_detector_command
 from eprogdr.estimator.cli import export_command, predict_command
 from eprogdr.metrics.cli import eval_command, gt_results_command
@@ -13,6 +15,13 @@ from eprogdr.train.cli import train_command
 app = typer.Typer(
     no_args_is_help=True, add_completion=False, help="EPRO-GDR: single-view 6D pose estimation."
 )
+
+
+@app.callback()
+def main(version: bool = version_option("eprogdr", __version__)) -> None:
+    """EPRO-GDR: single-view 6D pose estimation."""
+
+
 app.command("synth")(synth_command)
 app.command("eval")(eval_command)
 app.command("gt-results")(gt_results_command)

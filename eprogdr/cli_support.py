@@ -2,12 +2,16 @@
 
 Bad input (a missing file, a wrong option, an output that cannot be written) ends a command with exit
 code 2 and ``error: <message>`` on stderr, not a traceback. The training commands show, on rank 0, a
-progress bar and the latest metrics in a live table (in a terminal) or one line per log step.
+progress bar and the latest metrics in a live table (in a terminal) or one line per log step; stopped by
+SIGINT or SIGTERM they exit 130 or 143 with one line saying where they stopped and how to go on
+(:func:`interrupted_exit`).
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,6 +26,7 @@ from rich.table import Table
 from eprogdr.errors import InputError
 
 EXIT_INPUT_ERROR = 2
+EXIT_SIGNAL_BASE = 128
 R = TypeVar("R")
 
 
@@ -47,11 +52,59 @@ def _exit(err: InputError) -> typer.Exit:
 
 
 def write_error(err: OSError, out: Path) -> InputError:
-    """``err`` of writing ``out`` as bad input."""
+    """``err`` of writing ``out`` (a file, or a folder of outputs) as bad input."""
     # An output path that cannot be written (parent is a file, no permission, disk full) is a bad
-    # argument: report it like bad input instead of a traceback. Name the final path, not
-    # err.filename, which is the atomic writer's temporary file.
-    return InputError(f"cannot write the output ({err.strerror or err})", path=out)
+    # argument: report it like bad input instead of a traceback. Name the final path: a file in the
+    # output folder (a run's last.pt), never the atomic writer's temporary file.
+    path = Path(out)
+    if err.filename is not None:
+        failed = Path(os.fsdecode(err.filename))
+        if ".tmp" not in failed.name and path.absolute() in failed.absolute().parents:
+            path = failed
+    return InputError(f"cannot write the output ({err.strerror or err})", path=path)
+
+
+def interrupted_exit(err: KeyboardInterrupt) -> typer.Exit:
+    """A command stopped by SIGINT or SIGTERM: its one line (``err.message`` where the error says where it
+    stopped) on stderr and exit code 128 + the signal (130, 143)."""
+    signum = int(getattr(err, "signum", signal.SIGINT))
+    message = getattr(err, "message", None) or f"{signal.Signals(signum).name}: stopped"
+    Console(stderr=True).print(message, style="bold yellow", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(code=EXIT_SIGNAL_BASE + signum)
+
+
+def _duration(seconds: float) -> str:
+    """``42 s``, ``12 min``, ``3.5 h``."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def version_option(name: str, version: str):
+    """A ``--version`` option for an app's callback: prints ``NAME VERSION`` and exits."""
+
+    def show(value: bool) -> None:
+        if value:
+            typer.echo(f"{name} {version}")
+            raise typer.Exit()
+
+    return typer.Option(
+        False, "--version", callback=show, is_eager=True, help="Print the version and exit.", metavar=""
+    )
+
+
+def deprecated(old: str, new: str) -> None:
+    """Say on stderr that option ``old`` is spelled ``new`` now (the old spelling works one more
+    release)."""
+    Console(stderr=True).print(
+        f"note: {old} is deprecated, use {new} ({old} goes in the next release)",
+        style="yellow",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
 
 
 def progress_bar(label: str, console: Console, *, disable: bool = False) -> Progress:
@@ -106,17 +159,30 @@ def train_with_live_table(
         else None
     )
 
+    started: list[tuple[float, int]] = []  # (time, step) of the first log line: the ETA's origin
+
     def on_log(step: int, total: int, values: dict[str, float]) -> None:
         latest.update(values)
         progress.update(task, completed=step)
         if live is not None:
             live.update(Group(progress, table()))
-        elif main and val_key in values:
-            console.print(f"step {step}/{total}: {describe_val(values)}", highlight=False)
-        elif main:
+            return
+        if not main:
+            return
+        # Outside a terminal (a log file, a pipe): one line per log step with its share and an ETA.
+        now = time.monotonic()
+        if not started:
+            started.append((now, step))
+        t0, s0 = started[0]
+        head = f"step {step}/{total} ({100.0 * step / max(total, 1):.0f} %"
+        if step > s0:
+            head += f", ETA {_duration((now - t0) / (step - s0) * (total - step))}"
+        head += ")"
+        if val_key in values:
+            console.print(f"{head}: {describe_val(values)}", highlight=False)
+        else:
             console.print(
-                f"step {step}/{total}: loss {values['loss']:.4f} ({values['images_per_s']:.1f} img/s)",
-                highlight=False,
+                f"{head}: loss {values['loss']:.4f} ({values['images_per_s']:.1f} img/s)", highlight=False
             )
 
     if live is None:

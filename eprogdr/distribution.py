@@ -18,9 +18,11 @@ from eprogdr.errors import InputError
 from eprogdr.geometry import rotation_error
 
 FORMAT_VERSION = 1
-#: Largest translation accepted in a pose (metres): beyond 1000 km it is no object seen by a camera,
-#: and squares of such numbers overflow in the solvers (1e200 m gave tracebacks).
-MAX_TRANSLATION_M = 1.0e6
+#: Largest translation accepted in a distribution's poses (metres). Looser than the input poses' bound
+#: (``eprogdr.geometry.MAX_TRANSLATION_M``): the samples of a broad RGB-only distribution may run far
+#: along the ray; beyond 1000 km squares of such numbers overflow in the solvers (1e200 m gave
+#: tracebacks).
+MAX_SAMPLE_TRANSLATION_M = 1.0e6
 _ROT_ATOL = {np.dtype(np.float32): 1e-4, np.dtype(np.float64): 1e-6}
 _LOGW_ATOL = 1e-6
 
@@ -31,9 +33,9 @@ def _check_pose(name: str, T: np.ndarray, atol: float, where: str) -> None:
     if not np.all(np.isfinite(T)):
         raise InputError(f"{where}non-finite entries", field=name)
     t_max = float(np.max(np.abs(T[..., :3, 3]))) if T.size else 0.0
-    if t_max > MAX_TRANSLATION_M:
+    if t_max > MAX_SAMPLE_TRANSLATION_M:
         raise InputError(
-            f"{where}translation of {t_max:.3g} m, expected metres within {MAX_TRANSLATION_M:g} m",
+            f"{where}translation of {t_max:.3g} m, expected metres within {MAX_SAMPLE_TRANSLATION_M:g} m",
             field=name,
         )
     err = rotation_error(T[..., :3, :3])

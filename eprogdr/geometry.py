@@ -274,3 +274,167 @@ def nearest_symmetry(M: np.ndarray, symmetries: np.ndarray, corners: np.ndarray)
     feats = np.concatenate([u, R.reshape(R.shape[:-2] + (9,))], axis=-1)  # (..., 12)
     W = np.concatenate([2.0 * Q.T, -2.0 * P.reshape(-1, 9).T], axis=0)  # (12, S)
     return np.argmin(feats @ W + c, axis=-1)
+
+
+# ------------------------------------------------------------------------------------------ validation
+# The one set of rules for the poses, rotations and intrinsics a user gives (files, the API). Each
+# check raises InputError naming ``path`` and ``field``, ``where`` (e.g. ``"im_id 3"``) prefixing the
+# message. The loaders (``eprogdr.bop``, ``sceneopt.inputs``), the estimator and PnP all call these.
+
+ROTATION_TOL = 1e-4
+"""Largest ``max |RᵀR − I|`` of a rotation given as input: BOP files store rotations with about 6
+decimals; 1e-4 accepts those and refuses real garbage."""
+MAX_TRANSLATION_M = 1e4
+"""Largest translation component of an input pose (10 km): a larger one is another unit."""
+FOCAL_RANGE_PX = (1.0, 1e6)
+"""Focal lengths outside this range (pixels) are no camera: a typo or another unit."""
+MAX_IMAGE_SIDE_PX = 100_000
+"""Largest plausible image side (pixels): principal points and boxes beyond it are refused."""
+MAX_SKEW = 0.1
+"""Largest ``|K[0, 1]| / f_x`` (real cameras have none)."""
+PRINCIPAL_POINT_MIDDLE = (0.25, 0.75)
+"""The principal point lies in this fraction of the image's width and height (its middle half). One
+outside it means K was calibrated for another resolution (a resized or cropped image), which would
+put every pose off."""
+
+
+def _prefix(where: str | None) -> str:
+    return f"{where}: " if where else ""
+
+
+def _input_error(message: str, path, field: str | None, where: str | None):
+    from eprogdr.errors import InputError  # the maths above has no error types; only the checks do
+
+    return InputError(_prefix(where) + message, path=path, field=field)
+
+
+def _finite_array(
+    value, shape: tuple[int, ...], path, field: str, where: str | None, what: str
+) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        arr = None
+    if arr is None or arr.shape != shape or not np.all(np.isfinite(arr)):
+        bad_shape = arr is not None and arr.shape != shape
+        got = f"shape {arr.shape}" if bad_shape else "non-finite or non-numeric values"
+        raise _input_error(f"expected a finite {shape} {what}, got {got}", path, field, where)
+    return arr
+
+
+def rotation_problem(R: np.ndarray, tol: float = ROTATION_TOL) -> str | None:
+    """Why the finite (3, 3) R is no rotation (``max |RᵀR − I| > tol`` or a reflection), or None."""
+    err = float(rotation_error(R))
+    if err <= tol:
+        return None
+    detail = "determinant <= 0 (a reflection)" if np.isinf(err) else f"max |R^T R - I| = {err:.2e}"
+    return f"not a rotation matrix ({detail}; tolerance {tol:g})"
+
+
+def check_rotation(
+    R, *, path=None, field: str = "R", where: str | None = None, tol: float = ROTATION_TOL
+) -> np.ndarray:
+    """R as a finite (3, 3) float64 rotation, or InputError (see :func:`rotation_problem`)."""
+    R = _finite_array(R, (3, 3), path, field, where, "rotation")
+    problem = rotation_problem(R, tol)
+    if problem is not None:
+        raise _input_error(problem, path, field, where)
+    return R
+
+
+def check_pose(
+    T,
+    *,
+    path=None,
+    field: str = "T",
+    where: str | None = None,
+    tol: float = ROTATION_TOL,
+    max_translation_m: float = MAX_TRANSLATION_M,
+) -> np.ndarray:
+    """T as a finite (4, 4) float64 rigid transform in metres, or InputError: the rotation block a
+    rotation (``tol``), the last row 0 0 0 1, the translation within ``max_translation_m``."""
+    T = _finite_array(T, (4, 4), path, field, where, "pose")
+    problem = rotation_problem(T[:3, :3], tol)
+    if problem is not None:
+        raise _input_error(f"not a rigid transform: its rotation block is {problem}", path, field, where)
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=1e-8):
+        raise _input_error(
+            f"not a rigid transform: its last row is {T[3].tolist()}, not 0 0 0 1", path, field, where
+        )
+    if np.abs(T[:3, 3]).max() > max_translation_m:
+        raise _input_error(
+            f"translation {T[:3, 3].tolist()} is beyond {max_translation_m:g} m: poses are in metres",
+            path,
+            field,
+            where,
+        )
+    return T
+
+
+def pinhole_violations(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The structural rule of intrinsics, per matrix of finite K (B, 3, 3): (not_pinhole, singular),
+    each (B,) bool, True where it is broken.
+
+    A pinhole K is ``[[f_x, s, c_x], [0, f_y, c_y], [0, 0, 1]]`` with ``f_x, f_y > 0``: ``not_pinhole``
+    where the bottom row is not 0 0 1, ``singular`` where ``f_x <= 0``, ``f_y <= 0`` or ``K[1,0] != 0``.
+    PnP needs no more (an extreme focal length fails only its RoI there); every input K also passes
+    :func:`check_intrinsics`, which applies this rule first.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    not_pinhole = ~np.all(np.abs(K[:, 2] - [0.0, 0.0, 1.0]) <= 1e-9, axis=-1)
+    singular = ~((K[:, 0, 0] > 0) & (K[:, 1, 1] > 0) & (K[:, 1, 0] == 0))
+    return not_pinhole, singular
+
+
+def check_intrinsics(
+    K,
+    image_size: tuple[int, int] | None = None,
+    *,
+    path=None,
+    field: str = "K",
+    where: str | None = None,
+) -> np.ndarray:
+    """K as finite (3, 3) float64 pixel intrinsics of a real camera, or InputError.
+
+    The rule (one for every loader and the estimator): :func:`pinhole_violations`; focal lengths in
+    ``FOCAL_RANGE_PX``; skew ``|s| <= MAX_SKEW · f_x``; the principal point in ``(0, MAX_IMAGE_SIDE_PX)``
+    and, with ``image_size`` = (width, height), in the image's middle half (``PRINCIPAL_POINT_MIDDLE``).
+    """
+    K = _finite_array(K, (3, 3), path, field, where, "intrinsics matrix")
+    not_pinhole, singular = pinhole_violations(K[None])
+    if not_pinhole[0] or singular[0]:
+        raise _input_error(
+            f"expected fx, fy > 0, K[1,0] = 0 and last row 0 0 1, got {K.tolist()}", path, field, where
+        )
+    lo, hi = FOCAL_RANGE_PX
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (lo <= fx <= hi and lo <= fy <= hi):
+        raise _input_error(
+            f"focal lengths f_x {fx:g}, f_y {fy:g} px outside [{lo:g}, {hi:g}] (intrinsics in pixels)",
+            path,
+            field,
+            where,
+        )
+    if abs(K[0, 1]) > MAX_SKEW * fx:
+        raise _input_error(
+            f"skew K[0,1] = {K[0, 1]:g} is more than {MAX_SKEW:g} f_x (real cameras have none)",
+            path,
+            field,
+            where,
+        )
+    if not (0.0 < cx < MAX_IMAGE_SIDE_PX and 0.0 < cy < MAX_IMAGE_SIDE_PX):
+        raise _input_error(
+            f"principal point ({cx:g}, {cy:g}) outside (0, {MAX_IMAGE_SIDE_PX}) px", path, field, where
+        )
+    if image_size is not None:
+        W, H = image_size
+        a, b = PRINCIPAL_POINT_MIDDLE
+        if not (a * W < cx < b * W and a * H < cy < b * H):
+            raise _input_error(
+                f"principal point ({cx:g}, {cy:g}) lies outside the middle half of the {W}x{H} image: "
+                "the intrinsics are for another image size",
+                path,
+                field,
+                where,
+            )
+    return K

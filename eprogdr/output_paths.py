@@ -18,6 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
+from eprogdr.bop.fields import bop_id
 from eprogdr.errors import InputError
 
 _GROUND_TRUTH_FILES = ("camera", "test_targets", "dataset_info")
@@ -30,7 +31,7 @@ def _resolved(path: Path) -> Path:
 def _is_split_folder(folder: Path) -> bool:
     try:
         with os.scandir(folder) as it:
-            return any(e.is_dir() and e.name.isdigit() for e in it)
+            return any(e.is_dir() and bop_id(e.name) is not None for e in it)
     except OSError:
         return False
 

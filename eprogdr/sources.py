@@ -2,8 +2,9 @@
 
 A source turns one image (and, optionally, the detections to explain) into one
 :class:`~eprogdr.distribution.DetectionDistribution` per detection. The simulator
-(``eprogdr.simulate.Simulator``) is one; the network's estimator is the next. ``sceneopt`` takes any
-source through this protocol and never asks which one it has.
+(``eprogdr.simulate.Simulator``) is one and the network's estimator (``eprogdr.estimator.Estimator``,
+which needs the detections) another. ``sceneopt`` takes any source through this protocol
+(``sceneopt.pipeline.distributions_from_source``) and never asks which one it has.
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ def main(out: Path) -> None:
         f"AR {scores.overall.ar:.3f} (VSD {scores.overall.ar_vsd:.3f}, MSSD {scores.overall.ar_mssd:.3f}, "
         f"MSPD {scores.overall.ar_mspd:.3f})"
     )
-    print(f"open the scene with: .venv/bin/sceneopt view {out / 'scene.rrd'}")
+    print(f"open the scene with: sceneopt view {out / 'scene.rrd'}")
 
 
 if __name__ == "__main__":

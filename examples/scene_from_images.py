@@ -1,11 +1,11 @@
 """Optimize a scene from a plain folder of images with a cameras.json, through the Python API.
 
-Run: .venv/bin/python examples/scene_from_images.py [OUT_DIR] [--estimator CKPT|demo]
-         [--detector CKPT|demo|gt] [--cameras known|unknown]
+Run: python examples/scene_from_images.py [OUT_DIR] [--estimator CKPT|demo]
+         [--detector CKPT|demo | --gt-boxes] [--cameras known|unknown]
 
 It renders a few views of the built-in objects, writes them as a user would have them (``view_00.png``,
 ... and ``cameras.json`` with each image's intrinsics and, for known cameras, its ``T_world_cam``), and
-calls ``sceneopt.run``: detect, estimate every view, optimize, write the run folder. ``--detector gt``
+calls ``sceneopt.run``: detect, estimate every view, optimize, write the run folder. ``--gt-boxes``
 writes the ground-truth boxes to a BOP/GDRNPP detections file and passes that instead.
 """
 
@@ -44,11 +44,11 @@ def make_image_folder(out: Path, obj_ids, views: int, width: int, height: int, p
     return folder, bop.dataset_root / "models", boxes
 
 
-def main(out: Path, estimator: str, detector: str, cameras: str, samples: int) -> None:
+def main(out: Path, estimator: str, detector: str, gt_boxes: bool, cameras: str, samples: int) -> None:
     obj_ids = tuple(sorted(Estimator.from_checkpoint(estimator, device="cpu").obj_ids))
     folder, models, boxes = make_image_folder(out, obj_ids, 3, 320, 240, poses=cameras == "known")
     source = {"detector": detector}
-    if detector == "gt":
+    if gt_boxes:
         write_detections_json(out / "detections.json", boxes)
         source = {"detections": out / "detections.json"}
     result = sceneopt.run(
@@ -74,8 +74,9 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out", nargs="?", type=Path, default=Path("scene_from_images_out"))
     p.add_argument("--estimator", default="demo")
-    p.add_argument("--detector", default="demo", help="detector checkpoint, 'demo', or 'gt' (GT boxes)")
+    p.add_argument("--detector", default="demo", help="detector checkpoint, or 'demo'")
+    p.add_argument("--gt-boxes", action="store_true", help="the ground-truth boxes instead of the detector")
     p.add_argument("--cameras", default="known", choices=["known", "unknown"])
     p.add_argument("--samples", type=int, default=512)
     a = p.parse_args()
-    main(a.out, a.estimator, a.detector, a.cameras, a.samples)
+    main(a.out, a.estimator, a.detector, a.gt_boxes, a.cameras, a.samples)

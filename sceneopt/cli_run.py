@@ -7,14 +7,19 @@ folder never looks like a finished run).
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
 
-from eprogdr.errors import InputError
+from eprogdr.cli_support import cli_errors, deprecated
 
 _err = Console(stderr=True)
 _out = Console()
@@ -22,42 +27,46 @@ _out = Console()
 _STAGE_TEXT = {
     "detect": "detecting",
     "estimate": "estimating (pose distributions)",
+    "build": "building problems",
     "optimize": "optimizing",
     "score": "scoring (BOP19)",
 }
 
 
-def _fail(exc: InputError) -> None:
-    _err.print(f"error: {exc}", style="bold red", markup=False, highlight=False, soft_wrap=True)
-    raise typer.Exit(code=2)
+@contextmanager
+def _interruptible(out: Path | None) -> Iterator[None]:
+    """Ctrl-C: say how to resume and exit 130 (the run folder holds no manifest)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        where = f"{out} holds an unfinished run (no sceneopt_run.json); " if out is not None else ""
+        _err.print(
+            f"interrupted: {where}run the same command again to go on from the last finished stage",
+            style="bold yellow",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        raise typer.Exit(code=130) from None
 
 
-def _interrupted(out: Path | None) -> None:
-    where = f"{out} holds an unfinished run (no sceneopt_run.json); " if out is not None else ""
-    _err.print(
-        f"interrupted: {where}run the same command again to go on from the last finished stage",
-        style="bold yellow",
-        markup=False,
-        highlight=False,
-        soft_wrap=True,
-    )
-    raise typer.Exit(code=130)
+class StageProgress:
+    """rich progress bars, one per stage, fed by ``progress(stage, done, total)`` (``sceneopt.runner``,
+    ``sceneopt.job.fuse``); ``labels`` overrides a stage's text."""
 
-
-class _StageProgress:
-    """rich progress bars, one per stage, fed by ``sceneopt.runner``'s ``progress(stage, done, total)``."""
-
-    def __init__(self, progress: Progress):
+    def __init__(self, progress: Progress, labels: dict[str, str] | None = None):
         self.progress = progress
+        self.labels = {**_STAGE_TEXT, **(labels or {})}
         self.tasks: dict[str, int] = {}
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         if stage not in self.tasks:
-            self.tasks[stage] = self.progress.add_task(_STAGE_TEXT.get(stage, stage), total=max(total, 1))
+            self.tasks[stage] = self.progress.add_task(self.labels.get(stage, stage), total=max(total, 1))
         self.progress.update(self.tasks[stage], completed=done, total=max(total, 1))
 
 
-def _progress() -> Progress:
+def stage_progress() -> Progress:
+    """The bars of a command's stages, on stderr (stdout keeps the summary)."""
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -68,10 +77,43 @@ def _progress() -> Progress:
     )
 
 
-def print_run_summary(result, console: Console) -> None:
-    """The run's summary: counts, the scene table, the seconds per stage, the scores side by side."""
-    from rich.table import Table
+def objects_table(result) -> Table:
+    """One row per object of the fused scene: what it is, where, which views see it, how sure."""
+    table = Table(title="objects")
+    for col in ("#", "obj", "x, y, z (m)", "±xyz (cm)", "views", "score", "state"):
+        table.add_column(col, justify="right" if col not in ("views", "state") else "left", no_wrap=True)
+    table.caption = (
+        "#: index in scene.json; obj: obj_id; x, y, z: position in the world frame; ±xyz: 1σ of the "
+        "position (largest axis); views: the views that detected it (* dissents, keeps its own "
+        "estimate); state: fused, or own (not fused: every view keeps its own estimate)"
+    )
+    for s in result.solved:
+        for o in s.estimate.objects:
+            sigma = "-"
+            if o.covariance is not None:
+                R = np.asarray(o.T_world_obj)[:3, :3]
+                cov = R @ np.asarray(o.covariance)[3:, 3:] @ R.T
+                sigma = f"{100.0 * math.sqrt(max(float(np.max(np.linalg.eigvalsh(cov))), 0.0)):.1f}"
+            t = np.asarray(o.T_world_obj)[:3, 3]
+            dissent = set(o.dissenting_views)
+            views = ",".join(
+                f"{v}*" if v in dissent else str(v) for v in sorted({x.view_id for x in o.support})
+            )
+            table.add_row(
+                str(o.object_index),
+                str(o.obj_id),
+                f"{t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}",
+                sigma,
+                views or "-",
+                f"{o.score:.2f}" if math.isfinite(o.score) else "-",
+                "fused" if o.fused else "own",
+            )
+    return table
 
+
+def print_run_summary(result, console: Console, *, verbose: bool = False) -> None:
+    """The run's summary: counts, the objects, the scene table, the seconds per stage, the notes
+    (one line each; ``verbose``: every per-object note too), the scores side by side."""
     from sceneopt.outputs.report import print_summary
     from sceneopt.runner import scores_table
 
@@ -83,11 +125,19 @@ def print_run_summary(result, console: Console) -> None:
         highlight=False,
     )
     if result.solved:
-        print_summary(console, result.solved, result.out or Path("."), "scene.rrd" in result.files, files=[])
+        console.print(objects_table(result))
+        print_summary(
+            console,
+            result.solved,
+            result.out or Path("."),
+            "scene.rrd" in result.files,
+            files=[],
+            verbose=verbose,
+        )
     times = Table(title="seconds per stage")
     for stage in result.seconds:
-        times.add_column(stage, justify="right")
-    times.add_row(*(f"{v:.2f}" for v in result.seconds.values()))
+        times.add_column(stage, justify="right", no_wrap=True)
+    times.add_row(*(f"{v:.1f}" for v in result.seconds.values()))
     console.print(times)
     for note in result.notes:
         console.print(f"note: {note}", style="yellow", markup=False, highlight=False)
@@ -108,14 +158,18 @@ def print_run_summary(result, console: Console) -> None:
 def run_command(
     images: Path = typer.Argument(..., help="A BOP scene folder, or a folder of images with cameras.json."),
     models: str | None = typer.Option(
-        None, "--models", help="BOP models folder, or 'demo' (default: the BOP dataset's models/)."
+        None,
+        "--models",
+        help="BOP models folder, a mesh file (PLY/OBJ/GLB), or 'demo' (default: the BOP dataset's models/).",
     ),
     estimator: str = typer.Option("demo", "--estimator", help="Estimator checkpoint, or 'demo'."),
     detector: str | None = typer.Option(None, "--detector", help="Detector checkpoint, or 'demo'."),
     detections: Path | None = typer.Option(
         None, "--detections", help="BOP/GDRNPP detections JSON instead of the detector."
     ),
-    gt_boxes: bool = typer.Option(False, "--gt-boxes", help="Ground-truth boxes instead of the detector."),
+    gt_boxes: bool = typer.Option(
+        False, "--gt-boxes", help="Ground-truth boxes instead of the detector.", metavar=""
+    ),
     out: Path = typer.Option(..., "--out", help="Output folder (written as one unit)."),
     cameras: str = typer.Option("auto", "--cameras", help="known | unknown | auto (known when all posed)"),
     method: str = typer.Option("max-sum", "--method", help="max-sum | max | hybrid | robust-gaussian"),
@@ -126,15 +180,22 @@ def run_command(
         0.0, "--min-score", help="Estimate only detections scoring at least this."
     ),
     samples: int | None = typer.Option(None, "--samples", help="Pose samples per detection."),
-    depth: bool = typer.Option(True, "--depth/--no-depth", help="Refine with depth where images have it."),
-    rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Write the rerun recording scene.rrd."),
+    depth: bool = typer.Option(
+        True, "--depth/--no-depth", help="Refine with depth where images have it.", metavar=""
+    ),
+    rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Write the rerun recording scene.rrd.", metavar=""),
     device: str | None = typer.Option(None, "--device", help="torch device (default: CUDA if available)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run in --out."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the outputs of another run in --out.", metavar=""
+    ),
+    verbose: bool = typer.Option(
+        False, "--verbose", help="List every note (e.g. each object not fused).", metavar=""
+    ),
 ) -> None:
     """Detect, estimate every view, optimize the scene; write the run folder (and score it with GT)."""
     from sceneopt.runner import RunOptions, run
 
-    try:
+    with cli_errors(out), _interruptible(out):
         options = RunOptions(
             cameras=cameras,
             method=method,
@@ -145,7 +206,7 @@ def run_command(
             rrd=rrd,
             device=device,
         )
-        with _progress() as progress:
+        with stage_progress() as progress:
             result = run(
                 images,
                 models=models,
@@ -156,28 +217,24 @@ def run_command(
                 out=out,
                 overwrite=overwrite,
                 options=options,
-                progress=_StageProgress(progress),
+                progress=StageProgress(progress),
             )
-    except InputError as exc:
-        _fail(exc)
-    except KeyboardInterrupt:
-        _interrupted(out)
-    except OSError as exc:
-        where = exc.filename if exc.filename is not None else out
-        _fail(InputError(f"cannot write the output ({exc.strerror or exc})", path=where))
-    print_run_summary(result, _out)
+    print_run_summary(result, _out, verbose=verbose)
 
 
 def demo_command(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder (replaced if it holds a demo)."),
-    open_viewer: bool = typer.Option(False, "--open", help="Open the recording in the rerun viewer."),
+    open_viewer: bool = typer.Option(
+        False, "--open", help="Open the recording in the rerun viewer.", metavar=""
+    ),
     seed: int = typer.Option(14, "--seed", help="Scene seed (sceneopt.demo.DEFAULT_SEED; not 100 or 9001)."),
     views: int = typer.Option(5, "--views"),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
     estimator: str = typer.Option("demo", "--estimator", help="Estimator checkpoint, or 'demo'."),
-    detector: str = typer.Option(
-        "demo", "--detector", help="Detector checkpoint, 'demo', or 'gt' (GT boxes)."
+    detector: str = typer.Option("demo", "--detector", help="Detector checkpoint, or 'demo'."),
+    gt_boxes: bool = typer.Option(
+        False, "--gt-boxes", help="Ground-truth boxes instead of the detector.", metavar=""
     ),
     cameras: str = typer.Option("known", "--cameras", help="known | unknown"),
     samples: int | None = typer.Option(None, "--samples", help="Pose samples per detection."),
@@ -186,8 +243,11 @@ def demo_command(
     from sceneopt.demo import run_demo
 
     t0 = time.perf_counter()
-    try:
-        with _progress() as progress:
+    if detector == "gt":
+        deprecated("--detector gt", "--gt-boxes")
+        gt_boxes = True
+    with cli_errors(out), _interruptible(out / "run"):
+        with stage_progress() as progress:
             result = run_demo(
                 out,
                 seed=seed,
@@ -196,20 +256,17 @@ def demo_command(
                 height=height,
                 estimator=estimator,
                 detector=detector,
+                gt_boxes=gt_boxes,
                 cameras=cameras,
                 num_samples=samples,
-                progress=_StageProgress(progress),
+                progress=StageProgress(progress),
                 say=lambda msg: _err.print(msg, markup=False, highlight=False),
             )
-    except InputError as exc:
-        _fail(exc)
-    except KeyboardInterrupt:
-        _interrupted(out / "run")
     print_run_summary(result, _out)
     _out.print(f"demo: {time.perf_counter() - t0:.1f} s in all", markup=False, highlight=False)
     if open_viewer:
-        from sceneopt.outputs.viz import ViewerError
-        from sceneopt.outputs.viz import open_viewer as _open
+        from sceneopt.outputs.viewer import ViewerError
+        from sceneopt.outputs.viewer import open_viewer as _open
 
         try:
             _open(result.out / "scene.rrd")

@@ -75,13 +75,15 @@ def run_demo(
     width: int = 640,
     height: int = 480,
     estimator: str = "demo",
-    detector: str = "demo",
+    detector: str | None = "demo",
+    gt_boxes: bool = False,
     cameras: str = "known",
     num_samples: int | None = None,
     progress: Progress | None = None,
     say: Callable[[str], None] = print,
 ) -> RunResult:
-    """Render the scene and run the job on it (``detector="gt"``: ground-truth boxes)."""
+    """Render the scene and run the job on it (``gt_boxes``: the ground-truth boxes instead of the
+    detector)."""
     from eprogdr.synth.objects import demo_object
 
     out = Path(out)
@@ -109,13 +111,12 @@ def run_demo(
     prepare_demo_folder(out)
     say(f"rendering a scene of objects {list(obj_ids)}: {views} views at {width}x{height} (seed {seed})")
     scene = render_demo_scene(out / "dataset", obj_ids, seed=seed, views=views, width=width, height=height)
-    use_gt = detector == "gt"
     return run(
         scene,
         models=out / "dataset" / "models",
         estimator=est,
-        detector=None if use_gt else detector,
-        gt_boxes=use_gt,
+        detector=None if gt_boxes else detector,
+        gt_boxes=gt_boxes,
         out=out / "run",
         overwrite=True,
         options=options,

@@ -1,7 +1,7 @@
 """The main job: pose distributions in, solved scenes out.
 
 1. the distributions come from a file or from any :class:`~eprogdr.sources.DistributionSource`
-   (``distributions_from_source``: the simulator today, the network's estimator next; the
+   (``distributions_from_source``: the simulator, or the network's estimator given the boxes; the
    pipeline does not know which);
 2. ``build_problems`` (``sceneopt.frontend.problems``) validates them and builds every scene's
    problem once;
@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from eprogdr.bop.detections import Detection
 from eprogdr.distribution import DetectionDistribution
 from eprogdr.sources import DistributionSource
 from sceneopt.frontend.agreement import apply_support_policy
@@ -56,16 +57,26 @@ def distributions_from_source(
     split: str,
     source: DistributionSource,
     scene_ids: Sequence[int] | None = None,
+    detections: Sequence[Detection] | None = None,
 ) -> list[DetectionDistribution]:
-    """Every image's distributions from ``source`` (it picks its own detections), scenes and images
-    in id order. The source is used only through the ``DistributionSource`` protocol."""
+    """Every image's distributions from ``source``, scenes and images in id order.
+
+    detections: the 2D boxes to explain (each image gets its own, an image without any gets []);
+    None lets the source pick its own (the simulator's ground-truth ones; the estimator needs boxes
+    and says so). The source is used only through the ``DistributionSource`` protocol, so the
+    simulator and ``eprogdr.estimator.Estimator`` are interchangeable here.
+    """
     if not isinstance(source, DistributionSource):
         raise TypeError(f"{type(source).__name__} has no distributions_for_image(record, detections)")
+    by_image: dict[tuple[int, int], list[Detection]] = {}
+    for d in detections or ():
+        by_image.setdefault((d.scene_id, d.im_id), []).append(d)
     out: list[DetectionDistribution] = []
     for sid in dataset.scene_ids(split) if scene_ids is None else scene_ids:
         scene = dataset.scene(split, sid)
         for im_id in sorted(scene.images):
-            out.extend(source.distributions_for_image(scene.images[im_id], None))
+            boxes = None if detections is None else by_image.get((sid, im_id), [])
+            out.extend(source.distributions_for_image(scene.images[im_id], boxes))
     return out
 
 

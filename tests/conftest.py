@@ -36,4 +36,8 @@ def tiny_checkpoints(tiny_train_dataset, tmp_path_factory) -> dict[str, Path]:
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "slow: renders full-size datasets or runs whole commands (minutes)")
+    config.addinivalue_line(
+        "markers",
+        "slow: runs whole commands, scripts or documents as written, multi-process training or full-size "
+        "renders; `make test` leaves them out, `make test-all` (and CI) runs them",
+    )

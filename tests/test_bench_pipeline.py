@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_bench_pipeline_runs(tiny_multiview_dataset, tiny_checkpoints, tiny_train_dataset, tmp_path):
     from eprogdr.detector.config import load_detector_config
     from eprogdr.detector.trainer import train_detector

@@ -32,14 +32,28 @@ def _model(obj_id: int = 1) -> ObjectModel:
         bbox_min=np.array([-0.05, -0.03, -0.02]),
         bbox_size=np.array([0.1, 0.06, 0.04]),
         symmetries_discrete=flip[None],
-        symmetries_continuous=((np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.001, 0.0])),),
+    )
+
+
+def _can(obj_id: int = 7) -> ObjectModel:
+    """A cylinder about z, its continuous symmetry given with an unnormalised axis and an offset on it."""
+    mesh = trimesh.creation.cylinder(radius=0.03, height=0.08, sections=32)
+    lo, hi = mesh.bounds
+    return ObjectModel(
+        obj_id=obj_id,
+        mesh=mesh,
+        diameter=compute_diameter(mesh.vertices),
+        bbox_min=lo,
+        bbox_size=hi - lo,
+        symmetries_discrete=np.zeros((0, 4, 4)),
+        symmetries_continuous=((np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.0, 0.001])),),
     )
 
 
 @pytest.mark.parametrize("binary", [True, False])
 def test_round_trip(tmp_path, binary):
     m = _model()
-    write_models(tmp_path, [m, _model(7)], binary=binary)
+    write_models(tmp_path, [m, _can(7)], binary=binary)
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "models_info.json",
         "obj_000001.ply",
@@ -49,7 +63,7 @@ def test_round_trip(tmp_path, binary):
     assert info["1"]["diameter"] == pytest.approx(m.diameter * 1000)  # mm on disk
     assert info["1"]["min_x"] == pytest.approx(-50.0) and info["1"]["size_y"] == pytest.approx(60.0)
     assert info["1"]["symmetries_discrete"][0][11] == pytest.approx(1.0)  # t_z in mm
-    assert info["1"]["symmetries_continuous"] == [{"axis": [0.0, 0.0, 1.0], "offset": [0.0, 1.0, 0.0]}]
+    assert info["7"]["symmetries_continuous"] == [{"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 1.0]}]
     header = (tmp_path / "obj_000001.ply").read_bytes().split(b"end_header")[0].decode()
     for prop in ("x", "nx", "red", "green", "blue"):
         assert f"property {'uchar' if prop in ('red', 'green', 'blue') else 'float'} {prop}\n" in header
@@ -66,10 +80,10 @@ def test_round_trip(tmp_path, binary):
     np.testing.assert_allclose(r.bbox_min, m.bbox_min, atol=1e-12)
     np.testing.assert_allclose(r.bbox_size, m.bbox_size, atol=1e-12)
     np.testing.assert_allclose(r.symmetries_discrete, m.symmetries_discrete, atol=1e-12)
-    ((axis, offset),) = r.symmetries_continuous
+    assert r.is_symmetric and not r.symmetries_continuous
+    ((axis, offset),) = back[7].symmetries_continuous
     np.testing.assert_allclose(axis, [0, 0, 1])  # normalised
-    np.testing.assert_allclose(offset, [0, 0.001, 0], atol=1e-15)
-    assert r.is_symmetric
+    np.testing.assert_allclose(offset, [0, 0, 0.001], atol=1e-15)
 
 
 def test_write_is_deterministic(tmp_path):
@@ -235,9 +249,14 @@ def test_resample_for_evaluation_densifies_a_box_without_changing_it():
     from eprogdr.bop.models import resample_for_evaluation
 
     box = trimesh.creation.box(extents=(0.1, 0.06, 0.04))
-    model = ObjectModel(obj_id=1, mesh=box, diameter=float(np.linalg.norm([0.1, 0.06, 0.04])),
-                        bbox_min=np.array([-0.05, -0.03, -0.02]), bbox_size=np.array([0.1, 0.06, 0.04]),
-                        symmetries_discrete=np.zeros((0, 4, 4)))
+    model = ObjectModel(
+        obj_id=1,
+        mesh=box,
+        diameter=float(np.linalg.norm([0.1, 0.06, 0.04])),
+        bbox_min=np.array([-0.05, -0.03, -0.02]),
+        bbox_size=np.array([0.1, 0.06, 0.04]),
+        symmetries_discrete=np.zeros((0, 4, 4)),
+    )
     dense = resample_for_evaluation(model, max_edge_fraction=0.05)
     edges = dense.mesh.vertices[dense.mesh.edges_unique]
     assert np.linalg.norm(edges[:, 0] - edges[:, 1], axis=1).max() <= 0.05 * model.diameter + 1e-12
@@ -246,3 +265,95 @@ def test_resample_for_evaluation_densifies_a_box_without_changing_it():
     assert dense.mesh.is_watertight and np.isclose(dense.mesh.volume, box.volume)
     with pytest.raises(InputError, match="max_edge_fraction"):
         resample_for_evaluation(model, max_edge_fraction=0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# one reading of --models for every command (read_model_source)
+
+
+def _box_ply(path: Path, scale: float = 1.0) -> Path:
+    """A 120 x 80 x 45 mm box written in units of ``scale`` metres."""
+    trimesh.creation.box((0.12 / scale, 0.08 / scale, 0.045 / scale)).export(path)
+    return path
+
+
+def test_read_model_source_takes_a_folder_or_a_mesh(tmp_path):
+    from eprogdr.bop.models import read_model_source
+
+    write_models(tmp_path / "models", [_model(1), _can(7)])
+    src = read_model_source(tmp_path / "models")
+    assert sorted(src.models) == [1, 7] and src.folder == tmp_path / "models" and src.mesh is None
+
+    mesh = _box_ply(tmp_path / "my_box.ply", 0.001)  # in mm: guessed, and said
+    src = read_model_source(mesh)
+    (m,) = src.models.values()
+    assert m.obj_id == 1 and src.folder is None and src.mesh == mesh and src.units == "mm"
+    np.testing.assert_allclose(m.bbox_size, [0.12, 0.08, 0.045], atol=1e-9)
+    assert src.notes[0].startswith("mesh units: my_box.ply is 120 units across: read as millimetres")
+    # no symmetries declared: the shape's three flips are suggested (not used), with the JSON to declare
+    assert not m.is_symmetric and src.suggested is not None and len(src.suggested.discrete) == 3
+    assert (
+        "symmetries: none declared for my_box.ply; its shape maps onto itself under 180° about x, "
+        in src.notes[1]
+    )
+    entry = json.loads(src.notes[1].split("(or a --symmetries file): ")[1])
+    (tmp_path / "models_info.json").write_text(json.dumps(entry))  # declared beside the mesh: used
+    src = read_model_source(mesh, mesh_units="mm")
+    assert len(src.models[1].symmetries_discrete) == 3 and src.notes == (
+        f"symmetries: from {tmp_path / 'models_info.json'}",
+    )
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda p: p / "nothing.ply", "nothing.ply: --models: no such models folder or mesh file"),
+        (
+            lambda p: (p / "empty").mkdir() or p / "empty",
+            "empty: --models: a models folder needs models_info.json",
+        ),
+    ],
+)
+def test_read_model_source_refusals(tmp_path, make, message):
+    from eprogdr.bop.models import read_model_source
+
+    with pytest.raises(InputError, match=message):
+        read_model_source(make(tmp_path))
+
+
+def test_a_declared_symmetry_that_the_mesh_lacks_is_refused(tmp_path):
+    from eprogdr.bop.models import read_model_source
+
+    mesh = _box_ply(tmp_path / "my_box.ply")
+    quarter = make_pose(so3_exp(np.array([np.pi / 2, 0.0, 0.0])), np.zeros(3))  # about the long axis
+    (tmp_path / "models_info.json").write_text(
+        json.dumps({"1": {"symmetries_discrete": [quarter.reshape(16).tolist()]}})
+    )
+    with pytest.raises(InputError) as e:
+        read_model_source(mesh, mesh_units="m")
+    assert str(e.value).startswith(
+        f"{tmp_path / 'models_info.json'}: symmetries_discrete: obj_id 1, entry 0 (90° about x) does not map "
+        "the mesh onto itself: it moves the surface "
+    )
+
+
+def test_sceneopt_run_and_synth_read_a_mesh_the_same_way(tmp_path):
+    from eprogdr.synth.config import SynthConfig
+    from eprogdr.synth.object_set import load_object_set
+    from sceneopt.runner import resolve_models
+
+    mesh = _box_ply(tmp_path / "my_box.ply")
+    notes: list[str] = []
+    models, folder = resolve_models(mesh, notes=notes)  # refused before: "expected a BOP models folder"
+    assert folder is None and sorted(models) == [1]
+    assert notes[0].startswith("mesh units: my_box.ply is 0.12 units across: read as metres")
+    (synth,) = load_object_set(SynthConfig(models_path=mesh, mesh_units="m"))
+    np.testing.assert_array_equal(models[1].mesh.vertices, synth.mesh.vertices)
+    assert models[1].diameter == synth.diameter and models[1].path == synth.path == mesh
+    # and a BOP models folder in both
+    write_models(tmp_path / "models", [_model(1), _can(7)])
+    models, folder = resolve_models(str(tmp_path / "models"))
+    assert folder == tmp_path / "models" and sorted(models) == [1, 7]
+    assert [m.obj_id for m in load_object_set(SynthConfig(models_path=tmp_path / "models"))] == [1, 7]
+    with pytest.raises(InputError, match="--models: no such models folder or mesh file"):
+        resolve_models(tmp_path / "none.ply")

@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from eprogdr.bop.dataset import BopDataset, load_rgb
 from eprogdr.bop.detections import Detection, read_detections_json
+from eprogdr.checkpoints.io import FORMAT, load_checkpoint, save_checkpoint
 from eprogdr.cli import app
 from eprogdr.detector.config import DetectorNetConfig, load_detector_config
 from eprogdr.detector.dataset import DetectorDataset
@@ -29,7 +30,6 @@ from eprogdr.detector.recall import detection_recall
 from eprogdr.detector.targets import decode, encode_targets, letterbox
 from eprogdr.detector.trainer import train_detector
 from eprogdr.errors import InputError
-from eprogdr.train.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "detector_tiny.yaml"

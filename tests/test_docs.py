@@ -49,8 +49,17 @@ def _render(ns: dict, out: str) -> None:
     np.testing.assert_array_equal(ns["depth_mug"] > 0, rendered.amodal_masks[1])
 
 
+def _concepts(ns: dict, out: str) -> None:
+    # The page's AR table is what its example prints (it says so: deterministic).
+    table = (DOCS / "concepts.md").read_text().split("It prints", 1)[1]
+    documented = dict(re.findall(r"^\| ([a-z][^|]*?) \| ([01]\.\d{3}) \|$", table, re.M))
+    printed = dict(re.findall(r"^(.+?)\s+AR (\d\.\d{3})$", out, re.M))
+    assert len(documented) == 5 and documented == {k.strip(): v for k, v in printed.items()}
+
+
 CHECKS: dict[str, Callable[[dict, str], None]] = {
     "bop.md": _bop,
+    "concepts.md": _concepts,
     "metrics.md": _metrics,
     "pnp.md": _pnp,
     "render.md": _render,

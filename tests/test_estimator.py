@@ -86,7 +86,7 @@ def test_bad_input_gets_a_clear_error(estimator, dataset):
             img, rec.camera.K, [dets[0], Detection(0, 0, dets[0].obj_id, (W + 5.0, 10, 20, 20), 1)]
         )
     with pytest.raises(
-        InputError, match="principal point .* outside the middle of the 80x60 image: the intrinsics are for"
+        InputError, match="principal point .* outside the middle half of the 80x60 image: the intrinsics are"
     ):
         estimator.predict(img[::2, ::2].copy(), rec.camera.K, dets)
     with pytest.raises(
@@ -213,15 +213,14 @@ def test_predict_writes_a_file_that_sceneopt_optimize_takes(
             str(tiny_multiview_dataset),
             "--split",
             "test",
-            "--checkpoint",
+            "--estimator",
             str(tiny_checkpoints["phase2"]),
-            "--detections",
-            "gt",
+            "--gt-boxes",
             "--out",
             str(out),
             "--results",
             str(results),
-            "--num-samples",
+            "--samples",
             "16",
         ],
     )
@@ -289,3 +288,134 @@ def test_the_demo_checkpoint_loads_by_name():
     est = Estimator.from_checkpoint(DEMO, device="cpu")
     assert est.obj_ids == (1, 2, 3, 4, 5, 6) and est.models is not None
     assert all(p.dtype == torch.float32 for p in est.model.parameters())
+
+
+# ------------------------------------------------------------------------ inputs refused up front, named
+
+
+def test_a_box_off_the_image_names_the_image_file(estimator, dataset):
+    rec, img, dets = _image(dataset)
+    off = [dets[0], Detection(0, 0, dets[0].obj_id, (500.0, 10, 20, 20), 1)]
+    with pytest.raises(InputError) as e:
+        estimator.predict(img, rec.camera.K, off, image_path=rec.rgb_path)
+    assert str(e.value) == (
+        f"{rec.rgb_path}: detections[1].bbox: box [500.0, 10.0, 20.0, 20.0] lies outside the 160x120 image"
+    )
+
+
+def test_predict_split_refuses_a_box_off_its_image_before_any_work(estimator, dataset, monkeypatch, tmp_path):
+    from eprogdr.estimator.dataset_predict import predict_split
+
+    called = []
+    monkeypatch.setattr(estimator, "_predict_chunk", lambda *a, **k: called.append(1) or [])
+    rec = dataset.image("test", 1, 2)  # the last image of the split: every other one comes first
+    dets = [d for r in dataset.images("test") for d in ground_truth_detections(r)]
+    dets.append(Detection(1, 2, dets[0].obj_id, (10.0, 500.0, 20, 20), 1))
+    source = tmp_path / "dets.json"
+    with pytest.raises(InputError) as e:
+        predict_split(estimator, dataset, "test", dets, source=source)
+    k = len(ground_truth_detections(rec))
+    assert str(e.value) == (
+        f"{source}: detections[{k}].bbox: scene 1 im_id 2 ({rec.rgb_path.name}): "
+        "box [10.0, 500.0, 20.0, 20.0] lies outside the 160x120 image"
+    )
+    assert called == []
+
+
+def test_predict_split_refuses_intrinsics_of_another_image_size_naming_scene_camera(estimator, dataset):
+    from eprogdr.bop.records import Camera, ImageRecord
+    from eprogdr.estimator.dataset_predict import predict_split
+
+    rec, _, dets = _image(dataset)
+    K = rec.camera.K.copy()
+    K[0, 2] = 10.0
+
+    class OneImage:
+        def images(self, split):
+            camera = Camera(K=K)
+            return iter([ImageRecord(scene_id=0, im_id=0, camera=camera, gt=rec.gt, rgb_path=rec.rgb_path)])
+
+    with pytest.raises(InputError) as e:
+        predict_split(estimator, OneImage(), "test", dets)
+    assert str(e.value).startswith(
+        f"{rec.rgb_path.parent.parent / 'scene_camera.json'}: cam_K: scene 0 im_id 0: principal point (10, "
+    )
+
+
+def test_predict_ticks_after_each_batch_of_boxes(tiny_checkpoints, dataset):
+    est = Estimator.from_checkpoint(
+        tiny_checkpoints["phase2"], device="cpu", options=EstimatorOptions(num_samples=8, max_batch=2)
+    )
+    rec, img, dets = _image(dataset)
+    dets = (dets * 3)[:5]
+    ticks = []
+    out = est.predict(img, rec.camera.K, dets, on_batch=lambda done, total: ticks.append((done, total)))
+    assert len(out) == 5 and ticks == [(2, 5), (4, 5), (5, 5)]
+
+
+# ------------------------------------------------------------------------ depth in the wrong unit
+
+
+def test_depth_in_millimetres_is_refused_naming_the_unit(estimator, dataset):
+    rec, img, dets = _image(dataset)
+    depth = load_depth(rec)
+    assert len(estimator.predict(img, rec.camera.K, dets, depth)) == len(dets)  # metres: accepted
+    for scale, unit in ((1000.0, "millimetres"), (100.0, "centimetres")):
+        with pytest.raises(InputError) as e:
+            estimator.predict(img, rec.camera.K, dets, depth * scale, image_path=rec.rgb_path)
+        msg = str(e.value)
+        assert msg.startswith(f"{rec.rgb_path}: depth: depth looks like {unit}") and msg.endswith(
+            "depth must be metres"
+        )
+    with pytest.raises(InputError, match=r"depth: expected finite depths >= 0 in metres"):
+        estimator.predict(img, rec.camera.K, dets, -depth)
+
+
+def test_depth_checked_against_the_boxes_not_only_in_absolute_terms(estimator, dataset):
+    # 20x too far: every reading still plausible for some scene (< 50 m), but not for these boxes
+    rec, img, dets = _image(dataset)
+    depth = load_depth(rec) * 20.0
+    from eprogdr.bop.images import PLAUSIBLE_DEPTH_M, median_depth
+
+    assert median_depth(depth) < PLAUSIBLE_DEPTH_M[1]
+    with pytest.raises(InputError, match=r"depth looks like .*times the farthest objects of their size"):
+        estimator.predict(img, rec.camera.K, dets, depth)
+
+
+# ------------------------------------------------------------------------ devices
+
+
+@pytest.mark.parametrize(
+    ("device", "message"),
+    [
+        ("cuda", r"--device: 'cuda': this machine has no CUDA GPU \(it has: cpu\)"),
+        ("cuda:1", r"--device: 'cuda:1': this machine has no CUDA GPU"),
+        ("meta", r"--device: 'meta' holds no data and cannot run a network \(this machine has: cpu\)"),
+        ("bogus", r"--device: unknown device 'bogus' \(this machine has: cpu\)"),
+        ("", r"--device: expected a device name"),
+    ],
+)
+def test_a_device_this_machine_lacks_is_one_line_naming_those_it_has(monkeypatch, device, message):
+    from eprogdr.detector import Detector
+    from eprogdr.devices import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 0)
+    with pytest.raises(InputError, match=message) as e:
+        resolve_device(device)
+    assert e.value.field == "--device"
+    with pytest.raises(InputError, match=message):
+        Estimator.from_checkpoint(DEMO, device=device)
+    with pytest.raises(InputError, match=message):
+        Detector.from_checkpoint("demo", device=device)
+
+
+def test_a_device_that_exists_is_taken():
+    from eprogdr.devices import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device(None).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if torch.cuda.is_available():
+        assert resolve_device("cuda").type == "cuda"
+        with pytest.raises(InputError, match="CUDA GPU"):
+            resolve_device(f"cuda:{torch.cuda.device_count()}")

@@ -1,4 +1,4 @@
-"""The hostile-input list of issue 10, kept so that it stays fixed.
+"""The hostile-input list (image folders, datasets, commands), kept so that it stays fixed.
 
 Each case is something a hostile but realistic user does; each checks the outcome and, for a
 refusal, the message (one line, naming the file, field or argument). ``CASES`` counts them.
@@ -427,7 +427,7 @@ def test_results_csv_translation_1e200_is_refused(tmp_path):
     csv.write_text("scene_id,im_id,obj_id,score,R,t,time\n0,0,1,1.0,1 0 0 0 1 0 0 0 1,0 0 1e200,-1\n")
     with pytest.raises(InputError) as e:
         read_results_csv(csv)
-    assert e.value.field == "t" and "line 2: translation '0 0 1e200' mm is beyond 1e+09 mm" in str(e.value)
+    assert e.value.field == "t" and "line 2: translation '0 0 1e200' mm is beyond 1e+07 mm" in str(e.value)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -674,7 +674,7 @@ def test_sceneopt_view_web_server_dies_when_the_parent_is_terminated(tmp_path):
     ]
     parent = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
-        assert "serving the web viewer" in parent.stdout.readline()
+        assert "serving the recording in the web viewer: open http://127.0.0.1" in parent.stdout.readline()
         servers = _children(parent.pid)
         assert servers, "no viewer process"
         parent.send_signal(signal.SIGTERM)

@@ -117,3 +117,50 @@ def test_backbone_arguments_reach_timm_and_bad_ones_are_named():
     )
     with pytest.raises(InputError, match="network.backbone: timm cannot build 'resnet18'"):
         EProGDR(bad, np.zeros((1, 3)), np.ones((1, 3)))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"num_regions": 32},
+        {"num_regions": 7},
+        {"input_res": 96, "output_res": 24},
+        {"head_channels": 64},
+        {"pnp_channels": 64},
+        {"head_init": "torch"},
+        {"backbone": "resnet10t"},
+    ],
+    ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()),
+)
+def test_every_shape_field_changes_the_network_it_names(changes):
+    # NetworkConfig(num_regions=32) was accepted and the forward crashed (65 region channels
+    # were hard-coded in the head); each field must build a network that runs at its value
+    base = dict(backbone="resnet18", input_res=64, output_res=16, head_channels=32, pnp_channels=32)
+    cfg = NetworkConfig(**{**base, **changes})
+    torch.manual_seed(0)
+    net = EProGDR(cfg, np.zeros((3, 3)), np.ones((3, 3))).eval()
+    R, I = cfg.output_res, cfg.input_res
+    out = net(**_inputs(3, R=R, I=I))
+    assert out.head.region.shape == (3, 1 + cfg.num_regions, R, R)
+    assert out.head.w2d_logits.shape == (3, 2, R, R) and out.x3d.shape == (3, R * R, 3)
+    assert torch.isfinite(out.t).all() and out.rot6d.shape == (3, 6)
+    assert net.head.blocks[0][0].out_channels == cfg.head_channels
+    assert net.patch_pnp.convs[0].out_channels == cfg.pnp_channels
+    assert net.patch_pnp.convs[0].in_channels == 3 + 2 + cfg.num_regions
+    # the w2D rows start at zero whatever the number of regions (EPro-PnP v2's uniform weights)
+    assert torch.allclose(out.head.w2d_logits, torch.zeros_like(out.head.w2d_logits))
+
+
+@pytest.mark.parametrize(
+    "changes, text",
+    [
+        ({"num_regions": 0}, "num_regions: expected a positive integer <= 1024"),
+        ({"num_regions": 10**6}, "num_regions: expected a positive integer <= 1024"),
+        ({"head_channels": 10**9}, "head_channels: expected a positive integer <= 4096"),
+        ({"input_res": 2**40}, "input_res: expected a positive integer <= 2048"),
+    ],
+)
+def test_network_sizes_are_bounded(changes, text):
+    base = dict(backbone="resnet18", input_res=64, output_res=16, head_channels=32, pnp_channels=32)
+    with pytest.raises(InputError, match=text):
+        NetworkConfig(**{**base, **changes})

@@ -156,3 +156,30 @@ def test_bad_bounds_raise_naming_bounds():
         with pytest.raises(InputError, match=msg) as e:
             solve_pnp(*args, bounds=bounds)
         assert e.value.field == "bounds"
+
+
+@pytest.mark.parametrize(
+    ("row", "value", "pnp_message"),
+    [((1, 0), 3.0, "singular or invalid intrinsics in RoI 1"), ((2, 1), 0.1, "bottom row must be")],
+)
+def test_pnp_and_the_input_loaders_share_the_structural_intrinsics_rule(row, value, pnp_message):
+    """PnP applies the structural part of the one intrinsics rule (eprogdr.geometry): what it refuses,
+    the loaders and the estimator (``check_intrinsics``) refuse too; they add plausibility bounds."""
+    import numpy as np
+
+    from eprogdr.geometry import check_intrinsics, pinhole_violations
+
+    p, args = _base()
+    args[3][1][row] = value
+    with pytest.raises(InputError, match=pnp_message):
+        solve_pnp(*args)
+    K = args[3][1].numpy()
+    assert any(v[0] for v in pinhole_violations(K[None]))
+    with pytest.raises(InputError, match=r"K: expected fx, fy > 0, K\[1,0\] = 0 and last row 0 0 1"):
+        check_intrinsics(K)
+    # an extreme focal length is no call error for PnP (it fails its RoI only) but is no camera as input
+    K = p.K[1].numpy().copy()
+    K[0, 0] = 1e9
+    assert not any(v[0] for v in pinhole_violations(K[None]))
+    with pytest.raises(InputError, match="focal lengths"):
+        check_intrinsics(np.asarray(K))

@@ -370,7 +370,9 @@ def test_bad_poses_meshes_and_parameters():
     box = _coloured_box((0.1, 0.1, 0.1), (255, 255, 255))
     bad = _pose([0, 0, 0], [0, 0, 0.5])
     bad[:3, :3] *= 2.0
-    with pytest.raises(InputError, match=r"instances\[1\].T_cam_obj: expected a rigid transform"):
+    with pytest.raises(
+        InputError, match=r"instances\[1\].T_cam_obj: not a rigid transform: its rotation block"
+    ):
         good = invert_pose(_pose([0.1, 0.2, 0.3], [0, 0, -0.5]))
         render_scene([RenderInstance(box, good, 0), RenderInstance(box, bad, 1)], K, W, H)
     with pytest.raises(InputError, match="T_cam_obj: expected a finite \\(4, 4\\) pose"):

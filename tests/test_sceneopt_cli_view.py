@@ -59,19 +59,45 @@ def test_missing_recording_with_brackets_in_its_path(tmp_path):
     assert "runs[2024]" in r.output
 
 
-def test_web_viewer_serves_on_the_given_port(rrd):
+def test_web_viewer_url_names_the_grpc_proxy():
+    from urllib.parse import parse_qs, urlsplit
+
+    from sceneopt.outputs.viewer import web_viewer_url
+
+    url = urlsplit(web_viewer_url(9090, 9876))
+    assert (url.scheme, url.netloc) == ("http", "127.0.0.1:9090")
+    assert parse_qs(url.query)["url"] == ["rerun+http://127.0.0.1:9876/proxy"]
+
+
+def test_web_viewer_serves_on_the_given_port_and_prints_the_recording_url(rrd):
+    from urllib.parse import parse_qs, urlsplit
+
     port, grpc = _free_port(), _free_port()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "sceneopt.cli", "view", str(rrd), "--web", "--port", str(port)]
     proc = subprocess.Popen(
-        [*cmd, "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        [*cmd, "--grpc-port", str(grpc)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
         env=env,
     )
     try:
-        line = proc.stdout.readline()
-        assert f"http://127.0.0.1:{port}" in line
-        with socket.create_connection(("127.0.0.1", port), timeout=5):
-            pass
+        first, second = proc.stdout.readline(), proc.stdout.readline()
+        url = next(w for w in first.split() if w.startswith("http://"))
+        assert urlsplit(url).netloc == f"127.0.0.1:{port}"
+        # The printed address opens the recording: it names the gRPC proxy that streams it.
+        assert parse_qs(urlsplit(url).query)["url"] == [f"rerun+http://127.0.0.1:{grpc}/proxy"]
+        assert f"-L {port}:127.0.0.1:{port}" in second and f"-L {grpc}:127.0.0.1:{grpc}" in second
+        for p in (port, grpc):
+            with socket.create_connection(("127.0.0.1", p), timeout=5):
+                pass
     finally:
         proc.terminate()
-        proc.wait(timeout=20)
+        _, err = proc.communicate(timeout=20)
+    # rerun's own log line names the same proxy (it writes localhost where we write 127.0.0.1).
+    theirs = next(
+        w for line in err.splitlines() if "connect at" in line for w in line.split() if "?url=" in w
+    )
+    ours = parse_qs(urlsplit(url).query)["url"][0]
+    assert parse_qs(urlsplit(theirs).query)["url"][0].replace("localhost", "127.0.0.1") == ours

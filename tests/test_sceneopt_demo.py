@@ -34,8 +34,7 @@ def test_demo_with_tiny_checkpoints(tiny_checkpoints, tmp_path):
         str(out),
         "--estimator",
         str(tiny_checkpoints["phase2"]),
-        "--detector",
-        "gt",
+        "--gt-boxes",
         "--views",
         "3",
         "--width",
@@ -63,8 +62,9 @@ def test_demo_with_tiny_checkpoints(tiny_checkpoints, tmp_path):
 def test_demo_refuses_a_folder_it_did_not_write(tmp_path):
     (tmp_path / "mine.txt").write_text("keep me")
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--detector", "gt"])
-    # the folder is refused, never replaced
+    # the folder is refused, never replaced; the old spelling of --gt-boxes still works, with a note
     assert r.exit_code == 2 and "not a demo's" in _flat(r)
+    assert "note: --detector gt is deprecated, use --gt-boxes" in _flat(r)
     assert (tmp_path / "mine.txt").read_text() == "keep me"
 
 

@@ -1,5 +1,5 @@
 """The support policy after the solve: fusing never replaces a view's estimate by a pose its own
-distribution rules out (issue 16's targets), and RGB-only views triangulate."""
+distribution rules out (the fusion floor), and RGB-only views triangulate."""
 
 from __future__ import annotations
 
@@ -124,7 +124,7 @@ def _rgb_only(
 ) -> DetectionDistribution:
     """An RGB-only view of the truth: the mode ``depth_error`` m off along its ray, a Laplace covariance
     10 cm along the ray (2 mm across), and 95 % of the sample weight 3-8 m down the ray (the broken
-    distributions of issue 16) at a density almost as high as the mode's."""
+    distributions of the fusion-floor work) at a density almost as high as the mode's."""
     d = det.distribution
     T = d.mode
     ray = T[:3, 3] / np.linalg.norm(T[:3, 3])

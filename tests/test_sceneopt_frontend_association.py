@@ -1,4 +1,4 @@
-"""The centre screening of the all-pairs comparisons of one label (issue 10: unknown cameras must scale).
+"""The centre screening of the all-pairs comparisons of one label (unknown cameras must scale).
 
 ``screened_distances`` computes the symmetric distance only for component pairs whose box centres allow
 it to come within the pair's reach (d ≥ ‖c1 − c2‖ − how far a symmetry moves the centre). It must never

@@ -1,4 +1,4 @@
-"""The floor for unknown cameras (issue 16): a camera that cannot be placed with consistent support
+"""The floor for unknown cameras: a camera that cannot be placed with consistent support
 is not fused, and its view gives back its single-view rows; RANSAC's gate is capped so that broad
 distributions cannot vote for a relative camera pose."""
 

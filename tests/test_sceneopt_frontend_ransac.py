@@ -1,4 +1,4 @@
-"""Which view pairs RANSAC matches with unknown cameras (issue 10: unknown cameras must scale).
+"""Which view pairs RANSAC matches with unknown cameras (unknown cameras must scale).
 
 ``select_pairs`` keeps only pairs whose labels allow the inlier minimum, caps each view at its
 ``max_neighbours`` best-sharing partners and stays connected; ``match_views`` builds each view's

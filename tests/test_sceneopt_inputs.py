@@ -109,6 +109,14 @@ def test_corrupt_image(scene_dir, tmp_path):
         (lambda e: e.pop("K"), r"images.view_0.png: missing \(3x3 intrinsics"),
         (lambda e: e.update(K=[1, 2, 3]), r"K: images.view_0.png: expected 9 finite numbers"),
         (
+            lambda e: e.update(K=[[100, 0, 80, 0], [100, 60], [0, 0, 1]]),
+            r"K: images.view_0.png: expected 3 rows of 3 numbers, got rows of \[4, 2, 3\]",
+        ),
+        (
+            lambda e: e.update(K=[[100, 1e12, 80], [0, 100, 60], [0, 0, 1]]),
+            r"K: images.view_0.png: skew K\[0,1\] = 1e\+12 is more than 0.1 f_x",
+        ),
+        (
             lambda e: e.update(T_world_cam=(2 * np.eye(4)).tolist()),
             r"T_world_cam: images.view_0.png: not a rigid transform",
         ),
@@ -136,3 +144,85 @@ def test_principal_point_of_another_image_size(scene_dir, tmp_path):
     (root / "cameras.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match=r"K: view_0.png: principal point \(900, 60\) lies outside"):
         load_image_set(root)
+
+
+def test_principal_point_at_10_px_is_refused_when_loaded_not_after_the_detect_stage(scene_dir, tmp_path):
+    # inside the image, but outside its middle half: the estimator refused it only after detection
+    root = plain_folder(scene_dir, tmp_path / "imgs")
+    doc = json.loads((root / "cameras.json").read_text())
+    doc["images"]["view_1.png"]["K"] = [[100, 0, 10], [0, 100, 60], [0, 0, 1]]
+    (root / "cameras.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError) as e:
+        load_image_set(root, decode=False)
+    assert str(e.value) == (
+        f"{root / 'cameras.json'}: K: view_1.png: principal point (10, 60) lies outside the middle half of "
+        "the 160x120 image: the intrinsics are for another image size"
+    )
+
+
+@pytest.fixture(scope="module")
+def demo_estimator():
+    from eprogdr.estimator import DEMO, Estimator
+
+    return Estimator.from_checkpoint(DEMO, device="cpu")
+
+
+_INTRINSICS = {
+    "centred": [[100, 0, 80], [0, 100, 60], [0, 0, 1]],
+    "principal point at 10 px": [[100, 0, 10], [0, 100, 60], [0, 0, 1]],
+    "principal point at 0.3 W": [[100, 0, 48], [0, 100, 60], [0, 0, 1]],
+    "principal point at 0.2 W": [[100, 0, 32], [0, 100, 60], [0, 0, 1]],
+    "principal point at 0.8 H": [[100, 0, 80], [0, 100, 96], [0, 0, 1]],
+    "principal point outside": [[100, 0, 900], [0, 100, 60], [0, 0, 1]],
+    "fx 1e300": [[1e300, 0, 80], [0, 100, 60], [0, 0, 1]],
+    "fx 1e-300": [[1e-300, 0, 80], [0, 100, 60], [0, 0, 1]],
+    "skew 1e12": [[100, 1e12, 80], [0, 100, 60], [0, 0, 1]],
+    "small skew": [[100, 0.5, 80], [0, 100, 60], [0, 0, 1]],
+    "K[1,0] not 0": [[100, 0, 80], [3, 100, 60], [0, 0, 1]],
+    "last row": [[100, 0, 80], [0, 100, 60], [0, 0.1, 1]],
+}
+
+
+@pytest.mark.parametrize("name", sorted(_INTRINSICS))
+def test_the_image_loader_and_the_estimator_agree_on_intrinsics(scene_dir, tmp_path, demo_estimator, name):
+    """One rule (eprogdr.geometry.check_intrinsics): what one accepts the other accepts, so `sceneopt run`
+    never fails after its detect stage on intrinsics it loaded."""
+    from eprogdr.bop.images import read_rgb
+
+    K = _INTRINSICS[name]
+    root = plain_folder(scene_dir, tmp_path / "imgs", poses=False)
+    doc = json.loads((root / "cameras.json").read_text())
+    for entry in doc["images"].values():
+        entry["K"] = K
+    (root / "cameras.json").write_text(json.dumps(doc))
+    try:
+        load_image_set(root)
+        loaded = True
+    except InputError as e:
+        loaded, loader_error = False, e
+    try:
+        assert demo_estimator.predict(read_rgb(root / "view_0.png"), np.array(K, dtype=float), []) == []
+        estimated = True
+    except InputError as e:
+        estimated, estimator_error = False, e
+    assert loaded == estimated
+    if not loaded:
+        assert loader_error.detail.split(": ", 1)[1] == estimator_error.detail  # the same words, too
+    assert loaded == (name in {"centred", "principal point at 0.3 W", "small skew"})
+
+
+def test_bop_scene_depth_scale_of_another_unit_is_refused_when_loaded(scene_dir, tmp_path):
+    copy = tmp_path / "ds" / "test" / "000000"
+    shutil.copytree(scene_dir, copy)
+    doc = json.loads((copy / "scene_camera.json").read_text())
+    first = sorted(doc, key=int)[0]
+    scale = doc[first]["depth_scale"]
+    doc[first]["depth_scale"] = scale * 1000
+    (copy / "scene_camera.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError) as e:
+        load_image_set(copy)
+    msg = str(e.value)
+    name = f"rgb/{int(first):06d}.png"
+    head = f"{copy / 'scene_camera.json'}: depth_scale: {name}: with depth_scale {scale * 1000:g}"
+    assert msg.startswith(head)
+    assert f"raw depth x depth_scale must be millimetres (depth_scale {scale:g}?)" in msg

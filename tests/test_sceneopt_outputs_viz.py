@@ -194,7 +194,7 @@ def test_view_command_checks_the_recording(tmp_path):
 def test_rerun_viewer_ships_with_the_sdk():
     import subprocess
 
-    from sceneopt.outputs.viz import rerun_command
+    from sceneopt.outputs.viewer import rerun_command
 
     out = subprocess.run([*rerun_command(), "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and rr.__version__ in out.stdout
@@ -246,15 +246,21 @@ def test_visible_ellipsoid_states_its_magnification():
 
 def test_blueprint_opens_on_the_solver_timeline_framed_on_the_objects():
     """Poses are logged on the solver timeline only: on any other the scene collapses to the origin.
-    The 3D view starts 80 % of the way from the objects to the first camera, looking at them."""
+    The 3D view starts behind and above the first camera (its frustum in view), looking at them."""
     problem, estimate, *_ = _scene()
     assert scene_blueprint([(problem, estimate)]).time_panel.timeline == TIMELINE
     eye = _scene_eye(estimate)
     target = np.mean([o.T_world_obj[:3, 3] for o in estimate.objects], axis=0)
     cam = min(estimate.cameras, key=lambda c: c.view_id).T_world_cam
-    np.testing.assert_allclose(
-        eye.position.as_arrow_array().to_pylist()[0], target + 0.8 * (cam[:3, 3] - target)
-    )
+    from sceneopt.outputs.viz import EYE_BACK, EYE_LIFT
+
+    distance = np.linalg.norm(cam[:3, 3] - target)
+    expected = target + EYE_BACK * (cam[:3, 3] - target) - EYE_LIFT * distance * cam[:3, 1]
+    position = np.asarray(eye.position.as_arrow_array().to_pylist()[0])
+    np.testing.assert_allclose(position, expected, rtol=1e-6)
+    # The first camera is in front of the eye (between it and the objects), so its frustum shows.
+    assert np.dot(cam[:3, 3] - position, target - position) > 0
+    assert np.linalg.norm(position - target) > distance
     np.testing.assert_allclose(eye.look_target.as_arrow_array().to_pylist()[0], target)
     np.testing.assert_allclose(eye.eye_up.as_arrow_array().to_pylist()[0], -cam[:3, 1], atol=1e-7)
     assert _scene_eye(dataclasses.replace(estimate, objects=())) is None

@@ -283,3 +283,148 @@ def test_camera_uncertainty_makes_priors(scene_dir, ckpt, tmp_path, gt_run, came
         np.testing.assert_allclose(np.diag(by_view[0].prior_covariance)[3:], [0.005**2] * 3)
     else:  # every view gives a pose and an uncertainty: they anchor the views as camera priors
         assert all(v.T_world_cam_prior is not None for v in by_view.values())
+
+
+def _one_scene_copy(dataset: Path, dst: Path) -> Path:
+    """The dataset with scene 0 of its test split only (its targets filtered to match)."""
+    for sub in ("models", "models_eval"):
+        shutil.copytree(dataset / sub, dst / sub)
+    shutil.copytree(dataset / "test" / "000000", dst / "test" / "000000")
+    shutil.copy(dataset / "camera.json", dst / "camera.json")
+    targets = json.loads((dataset / "test_targets_bop19.json").read_text())
+    (dst / "test_targets_bop19.json").write_text(json.dumps([t for t in targets if t["scene_id"] == 0]))
+    return dst
+
+
+def test_run_scores_equal_eprogdr_eval_on_the_same_rows_whatever_the_models(
+    tiny_multiview_dataset, ckpt, tmp_path
+):
+    # With raw meshes (what --models demo gives: the box has 8 vertices) the run scored
+    # ADD(-S) against them; every scoring path must use the same evaluation models.
+    from eprogdr.cli import app as eprogdr_app
+    from eprogdr.synth.objects import demo_objects
+    from sceneopt.runner import RunOptions, run
+    from tests.synth_fixtures import TINY_OBJECT_IDS
+
+    data = _one_scene_copy(tiny_multiview_dataset, tmp_path / "data")
+    raw = {m.obj_id: m for m in demo_objects() if m.obj_id in TINY_OBJECT_IDS}
+    assert len(raw[3].mesh.vertices) == 8  # the box: why raw meshes cannot be scored against
+    out = tmp_path / "out"
+    run(
+        data / "test" / "000000",
+        models=raw,
+        estimator=ckpt,
+        gt_boxes=True,
+        out=out,
+        options=RunOptions(num_samples=32, min_views=1, rrd=False),
+    )
+    scores = json.loads((out / "scores.json").read_text())
+    for name, rows in (("single-view", "single_view_results.csv"), ("multi-view", "results.csv")):
+        r = runner.invoke(
+            eprogdr_app,
+            [
+                "eval",
+                "--dataset",
+                str(data),
+                "--results",
+                str(out / rows),
+                "--out",
+                str(tmp_path / f"{name}.json"),
+            ],
+        )
+        assert r.exit_code == 0, r.output
+        theirs = json.loads((tmp_path / f"{name}.json").read_text())
+        for key in (
+            "bop19_average_recall",
+            "bop19_average_recall_mssd",
+            "bop19_average_recall_mspd",
+            "add_s_0.1d",
+        ):
+            assert scores[name][key] == pytest.approx(theirs[key], abs=1e-9), (name, key)
+
+
+@pytest.mark.parametrize("change", ["depth", "mesh"])
+def test_a_resume_never_reuses_results_of_inputs_that_changed(
+    tiny_multiview_dataset, ckpt, tmp_path, monkeypatch, change
+):
+    # Stopped after its estimate stage, the depth images (or a mesh) then changed: the same
+    # command must not hand back the old distributions. Every file a stage reads is fingerprinted.
+    import cv2
+
+    import sceneopt.runner as runner_mod
+
+    data = _one_scene_copy(tiny_multiview_dataset, tmp_path / "data")
+    scene = data / "test" / "000000"
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner_mod, "optimize", interrupted)
+    out = tmp_path / "o"
+    assert _run(scene, "--estimator", ckpt, "--gt-boxes", "--out", out).exit_code == 130
+    assert (out / ".sceneopt-run" / "estimate.meta.json").is_file()
+    monkeypatch.undo()
+    if change == "depth":
+        for f in sorted((scene / "depth").iterdir()):
+            depth = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(f), depth // 10)
+    else:
+        import trimesh
+
+        mesh = data / "models" / "obj_000001.ply"  # the same surface, written as ASCII: other bytes
+        mesh.write_bytes(trimesh.load(mesh, process=False).export(file_type="ply", encoding="ascii"))
+    r = _run(scene, "--estimator", ckpt, "--gt-boxes", "--out", out)
+    assert r.exit_code == 2 and "holds an unfinished run of other inputs or options" in r.output, r.output
+    r = _run(scene, "--estimator", ckpt, "--gt-boxes", "--out", out, "--overwrite")
+    assert r.exit_code == 0, r.output
+
+
+def _along_the_ray(depths, weights=None):
+    from eprogdr.distribution import DetectionDistribution, PoseDistribution
+    from eprogdr.geometry import make_pose
+
+    k = len(depths)
+    w = np.full(k, 1.0 / k) if weights is None else np.asarray(weights, dtype=float) / np.sum(weights)
+    samples = np.stack([make_pose(np.eye(3), [0.0, 0.0, z]) for z in depths])
+    dist = PoseDistribution(
+        2,
+        0.9,
+        [1, 2, 30, 40],
+        make_pose(np.eye(3), [0.0, 0.0, 0.7]),
+        np.eye(6) * 1e-4,
+        samples,
+        np.log(w),
+        np.zeros(k),
+        1.0,
+    )
+    return DetectionDistribution(0, 0, dist)
+
+
+def test_depth_spread_is_the_weighted_90_percent_interval():
+    from sceneopt.job.estimate import depth_spread
+
+    assert depth_spread([]) is None
+    narrow = _along_the_ray(np.linspace(0.69, 0.71, 101))
+    broad = _along_the_ray(np.linspace(0.5, 4.5, 101))
+    width, depth = depth_spread([broad])
+    assert width == pytest.approx(0.9 * 4.0, rel=0.02) and depth == pytest.approx(0.7)
+    assert depth_spread([narrow])[0] == pytest.approx(0.9 * 0.02, rel=0.05)
+    # The weights count: all the mass near 1 m is a narrow interval, whatever the far samples.
+    w = np.where(np.abs(np.linspace(0.5, 4.5, 101) - 1.0) < 0.05, 1.0, 1e-9)
+    assert depth_spread([_along_the_ray(np.linspace(0.5, 4.5, 101), w)])[0] < 0.1
+
+
+def test_a_run_without_depth_says_how_broad_its_depths_are(scene_dir, ckpt, tmp_path):
+    # Photos without depth gave garbage in silence: the run says when its depths are that broad.
+    from sceneopt.job.estimate import depth_spread
+    from sceneopt.runner import DEPTH_SPREAD_WARNING, RunOptions, run
+
+    opts = RunOptions(num_samples=32, use_depth=False, rrd=False)
+    result = run(scene_dir, estimator=ckpt, gt_boxes=True, options=opts)
+    width, depth = depth_spread(result.distributions)
+    said = [n for n in result.notes if n.startswith("no depth for")]
+    assert bool(said) == (width > DEPTH_SPREAD_WARNING * depth)
+    if said:
+        assert f"{width:.2f} m" in said[0] and f"{depth:.2f} m" in said[0]
+    with_depth = run(scene_dir, estimator=ckpt, gt_boxes=True, options=RunOptions(num_samples=32, rrd=False))
+    assert not [n for n in with_depth.notes if n.startswith("no depth for")]  # every image has depth

@@ -113,3 +113,26 @@ def test_import_sceneopt_loads_neither_gtsam_nor_rerun():
     code = "import sceneopt; print(sceneopt.solve_scene.__module__)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "sceneopt.graph.solver"
+
+
+def test_the_estimator_is_a_source_given_the_boxes(tiny_multiview_dataset, tiny_checkpoints):
+    # The source protocol is the swap between simulator and estimator, and there is one way
+    # to estimate an image: the estimator as a source gives what `eprogdr predict` (predict_split) does.
+    from eprogdr.bop.dataset import BopDataset
+    from eprogdr.estimator import Estimator, EstimatorOptions
+    from eprogdr.estimator.dataset_predict import ground_truth_detections, predict_split
+
+    ds = BopDataset(tiny_multiview_dataset)
+    est = Estimator.from_checkpoint(
+        tiny_checkpoints["phase2"], options=EstimatorOptions(num_samples=16), models=ds.models()
+    )
+    assert isinstance(est, DistributionSource)
+    boxes = [d for r in ds.images("test") if r.scene_id == 0 for d in ground_truth_detections(r, est.obj_ids)]
+    got = distributions_from_source(ds, "test", est, scene_ids=[0], detections=boxes)
+    ref = predict_split(est, ds, "test", boxes, use_depth=True).distributions
+    assert len(got) == len(ref) > 0
+    for a, b in zip(got, ref, strict=True):
+        assert (a.scene_id, a.im_id, a.distribution.obj_id) == (b.scene_id, b.im_id, b.distribution.obj_id)
+        np.testing.assert_allclose(a.distribution.mode, b.distribution.mode, atol=1e-9)
+    with pytest.raises(InputError, match="needs detections"):
+        distributions_from_source(ds, "test", est, scene_ids=[0])

@@ -28,7 +28,8 @@ def test_cli_writes_a_multiview_test_split(tmp_path):
     out = tmp_path / "ds"
     res = runner.invoke(app, [str(out), "--split", "test", "--scenes", "1", "--views", "2", *TINY])
     assert res.exit_code == 0, res.output
-    assert "wrote 1 scene(s)" in _flat(res.output)
+    assert "wrote 1 scene(s) (" in _flat(res.output)
+    assert "kept" not in res.output  # a fresh folder: nothing about kept scenes (not "kept 0")
     ds = BopDataset(out)
     assert ds.scene_ids("test") == [0]
     assert sorted(ds.scene("test", 0).images) == [0, 1]
@@ -36,7 +37,7 @@ def test_cli_writes_a_multiview_test_split(tmp_path):
     assert {g.obj_id for g in ds.image("test", 0, 0).gt} <= {3, 6}
     # running it again keeps the complete scene
     res = runner.invoke(app, [str(out), "--split", "test", "--scenes", "1", "--views", "2", *TINY])
-    assert res.exit_code == 0 and "kept 1 complete" in _flat(res.output)
+    assert res.exit_code == 0 and "wrote 0 scene(s), kept 1 complete one(s)" in _flat(res.output)
 
 
 def test_cli_train_pbr_split(tmp_path):
@@ -133,3 +134,26 @@ def test_cli_unwritable_output_is_an_error_message_not_a_traceback(tmp_path):
     assert res.exit_code == 2, res.output
     assert "error:" in res.output and "cannot write" in _flat(res.output) and "a_file" in _flat(res.output)
     assert res.exception is None or isinstance(res.exception, SystemExit)
+
+
+def test_cli_mesh_of_ones_own_suggests_its_symmetries_and_refuses_a_wrong_one(tmp_path):
+    import trimesh
+
+    mesh = tmp_path / "my_box.ply"
+    trimesh.creation.box((0.12, 0.08, 0.045)).export(mesh)
+    small = ["--scenes", "1", "--views", "2", "--width", "48", "--height", "36", "--mesh-units", "m"]
+    res = runner.invoke(app, [str(tmp_path / "ds"), "--models", str(mesh), *small])
+    assert res.exit_code == 0, res.output
+    flat = _flat(res.output)
+    assert "symmetries: none declared for my_box.ply; its shape maps onto itself under 180° about x, " in flat
+    assert '{"1": {"symmetries_discrete": [[1.0, 0.0, 0.0, 0.0, 0.0, -1.0,' in flat
+    # a quarter turn about the long axis, declared beside the mesh: refused in one line, nothing written
+    quarter = [1, 0, 0, 0, 0, 0, -1, 0, 0, 1, 0, 0, 0, 0, 0, 1]
+    (tmp_path / "models_info.json").write_text(json.dumps({"1": {"symmetries_discrete": [quarter]}}))
+    res = runner.invoke(app, [str(tmp_path / "ds2"), "--models", str(mesh), *small])
+    assert res.exit_code == 2
+    assert (
+        "models_info.json: symmetries_discrete: obj_id 1, entry 0 (90° about x) does not map the mesh onto "
+        "itself: it moves the surface"
+    ) in _flat(res.output)
+    assert not (tmp_path / "ds2").exists()

@@ -16,13 +16,13 @@ import yaml
 from torch.utils.data import default_collate
 
 from eprogdr.bop.dataset import BopDataset
+from eprogdr.checkpoints.io import FORMAT, load_checkpoint, save_checkpoint
 from eprogdr.data.object_geometry import object_geometries
 from eprogdr.data.roi_dataset import RoiDataset
 from eprogdr.errors import InputError
 from eprogdr.net.model import EProGDR
 from eprogdr.pnp.layer import EProPnP
 from eprogdr.pnp.pose_vector import matrix_to_yvec
-from eprogdr.train.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, load_config
 from eprogdr.train.losses import total_loss
 from eprogdr.train.run import RANGER, create_optimizer

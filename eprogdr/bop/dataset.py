@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from eprogdr.bop import images as _images
-from eprogdr.bop.fields import require_int
+from eprogdr.bop.fields import bop_id, require_int
 from eprogdr.bop.json_io import read_json
 from eprogdr.bop.models import MODELS_INFO, read_models, read_models_info
 from eprogdr.bop.records import ImageRecord, ObjectModel, Scene, TestTarget
@@ -30,7 +30,7 @@ _DEPTH_SUFFIXES = (".png", ".tif")
 
 
 def _is_scene_dir(entry: os.DirEntry[str]) -> bool:
-    return entry.is_dir() and entry.name.isdigit()
+    return entry.is_dir() and bop_id(entry.name) is not None
 
 
 def _listing(folder: Path) -> set[str] | None:

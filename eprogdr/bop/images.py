@@ -3,7 +3,13 @@
 Reading uses PIL because it raises on truncated PNG/JPEG files, where OpenCV returns a
 partly grey image or ``None`` with only a warning. Writing uses PIL with a fixed PNG
 compression level and no metadata, so the same array gives byte-identical files; writes
-are atomic. Depth conversion (raw x depth_scale = mm) happens here and nowhere else.
+are atomic. Depth conversion (raw x depth_scale = mm) happens here and nowhere else, and so does the
+check that a depth image is in metres (:func:`check_depth_metres`).
+
+EXIF orientation: an image whose EXIF orientation tag is not 1 (a phone photo stored sideways, to be
+shown rotated) is **refused**, not rotated: its intrinsics may be those of the stored pixels or of the
+rotated view, and guessing wrong would put every pose off. Rotate the pixels and drop the tag (e.g.
+``PIL.ImageOps.exif_transpose``), then give K for the upright image.
 """
 
 from __future__ import annotations
@@ -20,6 +26,35 @@ from eprogdr.errors import InputError
 PNG_COMPRESS_LEVEL = 6
 JPEG_QUALITY = 95
 _DEPTH_MAX_RAW = 65535
+_EXIF_ORIENTATION = 0x0112
+_ORIENTATIONS = {
+    2: "mirrored",
+    3: "rotated 180°",
+    4: "flipped upside down",
+    5: "mirrored and rotated 90°",
+    6: "rotated 90°",
+    7: "mirrored and rotated 270°",
+    8: "rotated 270°",
+}
+PLAUSIBLE_DEPTH_M = (0.01, 50.0)
+"""The range of the median reading of a depth image in metres: beyond it the depth is in another unit
+(millimetres give 100 to 10 000 "metres" for objects at 0.1 to 10 m)."""
+_UNITS = {"millimetres": 1e3, "centimetres": 1e2, "tenths of a millimetre": 1e4, "kilometres": 1e-3}
+
+
+def _check_orientation(im: Image.Image, path: Path) -> None:
+    try:
+        orientation = im.getexif().get(_EXIF_ORIENTATION, 1)
+    except Exception:  # a broken EXIF block is no orientation; the pixels decide
+        return
+    if orientation not in (1, None):
+        what = _ORIENTATIONS.get(orientation, "an unknown orientation")
+        raise InputError(
+            f"EXIF orientation {orientation} ({what}): the stored pixels are not the upright image and "
+            "the intrinsics could be for either; save the image upright without the tag (e.g. "
+            "PIL.ImageOps.exif_transpose) and give K for it",
+            path=path,
+        )
 
 
 def _open_loaded(path: Path) -> Image.Image:
@@ -27,6 +62,7 @@ def _open_loaded(path: Path) -> Image.Image:
     try:
         with Image.open(path) as im:
             im.load()
+            _check_orientation(im, path)
             return im.copy() if im.mode != "P" else im.convert("RGB")
     except FileNotFoundError:
         raise InputError("image file not found", path=path) from None
@@ -60,6 +96,48 @@ def read_depth(path: str | Path, depth_scale: float) -> np.ndarray:
             path=path,
         )
     return (raw.astype(np.float64) * (float(depth_scale) / 1000.0)).astype(np.float32)
+
+
+def median_depth(depth_m: np.ndarray) -> float | None:
+    """The median of the readings (finite, > 0) of a depth image, or None where there is none."""
+    depth_m = np.asarray(depth_m)
+    valid = depth_m[np.isfinite(depth_m) & (depth_m > 0)]
+    return float(np.median(valid)) if valid.size else None
+
+
+def unit_of(factor: float) -> str:
+    """The unit a depth that is ``factor`` times its value in metres is in (``1000`` -> millimetres)."""
+    return min(_UNITS, key=lambda u: abs(np.log10(factor) - np.log10(_UNITS[u])))
+
+
+def depth_unit_problem(depth_m: np.ndarray) -> tuple[str, float] | None:
+    """(the unit it looks like, the median) when the median reading of a depth image said to be in
+    metres is outside ``PLAUSIBLE_DEPTH_M``, else None (also for an image without readings)."""
+    m = median_depth(depth_m)
+    if m is None:
+        return None
+    lo, hi = PLAUSIBLE_DEPTH_M
+    if lo <= m <= hi:
+        return None
+    return unit_of(m), m  # relative to 1 m, the middle of the plausible range (log scale)
+
+
+def check_depth_metres(depth_m: np.ndarray, *, path: Path | None = None, field: str = "depth") -> None:
+    """Refuse a depth image (H, W) that is not metres: non-finite or negative values, or a median reading
+    outside ``PLAUSIBLE_DEPTH_M`` ("depth looks like millimetres; depth must be metres")."""
+    depth_m = np.asarray(depth_m)
+    if not np.all(np.isfinite(depth_m)) or (depth_m.size and float(depth_m.min()) < 0):
+        raise InputError("expected finite depths >= 0 in metres (0 = no reading)", path=path, field=field)
+    problem = depth_unit_problem(depth_m)
+    if problem is not None:
+        unit, m = problem
+        lo, hi = PLAUSIBLE_DEPTH_M
+        raise InputError(
+            f"depth looks like {unit} (median reading {m:.4g}, where {lo:g} to {hi:g} m is plausible); "
+            "depth must be metres",
+            path=path,
+            field=field,
+        )
 
 
 def read_mask(path: str | Path) -> np.ndarray:
@@ -143,6 +221,7 @@ def read_image_size(path: str | Path) -> tuple[int, int]:
     path = Path(path)
     try:
         with Image.open(path) as im:
+            _check_orientation(im, path)
             return int(im.size[0]), int(im.size[1])
     except FileNotFoundError:
         raise InputError("image file not found", path=path) from None

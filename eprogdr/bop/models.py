@@ -12,7 +12,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import json
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +23,10 @@ import trimesh
 from PIL import Image
 
 from eprogdr.atomic_io import atomic_write_bytes
-from eprogdr.bop.fields import finite_floats, require_number
+from eprogdr.bop.fields import bop_id, finite_floats, require_number
 from eprogdr.bop.json_io import read_json, write_bop_json
 from eprogdr.bop.records import ObjectModel
+from eprogdr.bop.symmetry_search import SymmetrySuggestion, check_symmetries, suggest_symmetries
 from eprogdr.errors import InputError
 from eprogdr.geometry import rotation_error
 
@@ -203,7 +206,7 @@ def read_models(models_dir: str | Path, obj_ids: Sequence[int] | None = None) ->
             bbox_min.append(lo_m)
             bbox_size.append(size_m)
         disc, cont = _parse_symmetries(entry, obj_id, info_path)
-        out[obj_id] = ObjectModel(
+        model = ObjectModel(
             obj_id=obj_id,
             mesh=mesh,
             diameter=diameter,
@@ -213,6 +216,9 @@ def read_models(models_dir: str | Path, obj_ids: Sequence[int] | None = None) ->
             symmetries_continuous=cont,
             path=mesh_path,
         )
+        # A declared symmetry that does not map the mesh onto itself would teach and score wrong poses.
+        check_symmetries(model, path=info_path)
+        out[obj_id] = model
     return out
 
 
@@ -258,7 +264,7 @@ def user_mesh_symmetries(
         raise InputError("symmetries file not found", path=path, field="--symmetries")
     info = read_models_info(path)
     stem = mesh_path.stem
-    named = int(stem[4:]) if stem.startswith("obj_") and stem[4:].isdigit() else None
+    named = int(stem[4:]) if stem.startswith("obj_") and bop_id(stem[4:]) is not None else None
     if named is not None and named in info:
         key = named
     elif len(info) == 1:
@@ -279,13 +285,17 @@ def read_user_mesh(
     units: str | None = "m",
     symmetries_discrete: np.ndarray | Sequence[np.ndarray] = (),
     symmetries_continuous: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+    *,
+    symmetries_from: str | Path | None = None,
 ) -> ObjectModel:
     """Load any mesh trimesh reads (PLY, OBJ, GLB, ...) as an ObjectModel in metres.
 
     ``units`` is the unit of the file: "m" (default), "cm" or "mm", or None to guess it from the
     size (``guess_mesh_units``). Diameter and bounding box
     are computed from the vertices. Symmetries are given by the caller in metres in the model
-    frame: discrete ones (S, 4, 4) without the identity, continuous ones as (axis, offset).
+    frame: discrete ones (S, 4, 4) without the identity, continuous ones as (axis, offset); one that
+    does not map the mesh onto itself is refused (``symmetry_search.check_symmetries``; the error
+    names ``symmetries_from``, the file they came from, or else the mesh).
     """
     path = Path(path)
     if units is None:
@@ -311,7 +321,7 @@ def read_user_mesh(
             )
         cont.append((axis / norm, offset))
     lo, hi = verts.min(axis=0), verts.max(axis=0)
-    return ObjectModel(
+    model = ObjectModel(
         obj_id=int(obj_id),
         mesh=mesh,
         diameter=compute_diameter(verts),
@@ -320,6 +330,99 @@ def read_user_mesh(
         symmetries_discrete=disc,
         symmetries_continuous=tuple(cont),
         path=path,
+    )
+    check_symmetries(model, path=symmetries_from if symmetries_from is not None else path)
+    return model
+
+
+# ---------------------------------------------------------------------------------------------
+# one way to name the models of a command
+
+
+@dataclass(frozen=True)
+class ModelSource:
+    """The models a ``--models PATH`` names (:func:`read_model_source`).
+
+    models: {obj_id: ObjectModel} in metres. folder: the BOP models folder (None for a mesh file).
+    mesh: the mesh file (None for a folder). units: the mesh file's units as used ("m", "cm", "mm";
+    None for a folder). symmetries_file: the file the mesh's symmetries came from, or None.
+    suggested: the symmetries found on a mesh given without any (``suggest``), else None.
+    notes: one line each for the user: the units guessed, the symmetries' file, the suggestion.
+    """
+
+    models: dict[int, ObjectModel]
+    folder: Path | None = None
+    mesh: Path | None = None
+    units: str | None = None
+    symmetries_file: Path | None = None
+    suggested: SymmetrySuggestion | None = None
+    notes: tuple[str, ...] = ()
+
+
+def read_model_source(
+    path: str | Path,
+    *,
+    mesh_units: str | None = None,
+    symmetries: str | Path | None = None,
+    obj_id: int = 1,
+    suggest: bool = True,
+    field: str = "--models",
+) -> ModelSource:
+    """The models of a command's ``--models``: a BOP models folder or one mesh file, read the same way
+    by every command (``eprogdr synth``, ``sceneopt run``).
+
+    - A folder must hold ``models_info.json`` (read with :func:`read_models`); ``mesh_units`` and
+      ``symmetries`` do not apply to it (it is in mm and declares its symmetries).
+    - A mesh file (PLY, OBJ, GLB, ... anything trimesh reads) becomes obj_id ``obj_id`` in units
+      ``mesh_units`` (None: guessed from its size, and said in ``notes``), with the symmetries of
+      ``symmetries`` (a models_info.json-style file) or of a ``models_info.json`` beside it
+      (:func:`user_mesh_symmetries`). Given none, with ``suggest`` the symmetries of its shape are
+      found (``symmetry_search.suggest_symmetries``) and listed in ``notes`` with the JSON to declare
+      them; they are not used unless declared (texture may break them).
+
+    Declared symmetries that do not map their mesh onto itself are refused (InputError).
+    """
+    path = Path(path)
+    if path.is_dir():  # in mm, with its own symmetries: mesh_units and symmetries do not apply
+        if not (path / MODELS_INFO).is_file():
+            raise InputError(
+                f"a models folder needs {MODELS_INFO} (give a BOP models folder or one mesh file)",
+                path=path,
+                field=field,
+            )
+        return ModelSource(models=read_models(path), folder=path)
+    if not path.exists():
+        raise InputError(
+            "no such models folder or mesh file (give a BOP models folder or a PLY/OBJ/GLB mesh)",
+            path=path,
+            field=field,
+        )
+    notes: list[str] = []
+    units = mesh_units
+    if units is None:
+        units, why = guess_mesh_units(path)
+        notes.append(f"mesh units: {why}")
+    disc, cont, used = user_mesh_symmetries(path, obj_id, symmetries)
+    if used is not None:
+        notes.append(f"symmetries: from {used}")
+    model = read_user_mesh(path, obj_id, units, disc, cont, symmetries_from=used)
+    suggested = None
+    if used is None and suggest and len(model.mesh.faces):
+        suggested = suggest_symmetries(model)
+        if suggested.found:
+            entry = {str(obj_id): suggested.models_info_fields()}
+            notes.append(
+                f"symmetries: none declared for {path.name}; its shape maps onto itself under "
+                f"{', '.join(suggested.describe())}. If its texture does too, declare them in a "
+                f"{MODELS_INFO} beside it (or a --symmetries file): {json.dumps(entry)}"
+            )
+    return ModelSource(
+        models={model.obj_id: model},
+        mesh=path,
+        units=units,
+        symmetries_file=used,
+        suggested=suggested,
+        notes=tuple(notes),
     )
 
 

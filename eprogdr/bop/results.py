@@ -19,15 +19,12 @@ import numpy as np
 
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop.fields import normalize_image_record
-from eprogdr.distribution import MAX_TRANSLATION_M
 from eprogdr.errors import InputError
-from eprogdr.geometry import rotation_error
+from eprogdr.geometry import MAX_TRANSLATION_M, ROTATION_TOL, rotation_error
 from eprogdr.text_files import read_text
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 TIME_TOL = 1e-3  # seconds, as check_consistent_timings
-_READ_ROT_TOL = 1e-4  # methods write R with ~6 decimals
-_WRITE_ROT_TOL = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,7 +89,7 @@ def write_results_csv(path: str | Path, estimates: Iterable[PoseEstimate]) -> No
     buf.write(HEADER + "\n")
     for i, e in enumerate(estimates):
         err = float(rotation_error(e.R))
-        if not err <= _WRITE_ROT_TOL:
+        if not err <= ROTATION_TOL:
             raise InputError(
                 f"estimate {i}: rotation is not orthonormal (error {err:.2e})", path=path, field="R"
             )
@@ -160,7 +157,7 @@ def read_results_csv(path: str | Path, check_timings: bool = True) -> list[PoseE
         score = _float(elems[3], path, line_no, "score")
         R = _floats(elems[4], 9, path, line_no, "R").reshape(3, 3)
         err = float(rotation_error(R))
-        if not err <= _READ_ROT_TOL:
+        if not err <= ROTATION_TOL:  # methods write R with ~6 decimals
             raise InputError(
                 f"line {line_no}: R is not a rotation matrix (error {err:.2e})", path=path, field="R"
             )

@@ -12,11 +12,18 @@ from typing import Any
 
 import numpy as np
 
-from eprogdr.bop.fields import finite_floats, parse_rotation, require_int, require_number
+from eprogdr.bop.fields import (
+    finite_floats,
+    parse_depth_scale,
+    parse_intrinsics,
+    parse_rotation,
+    require_int,
+    require_number,
+)
 from eprogdr.bop.json_io import read_json
 from eprogdr.bop.records import Camera, GTInfo, GTInstance
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, make_pose
+from eprogdr.geometry import MAX_TRANSLATION_M, invert_pose, make_pose
 
 
 def _im_dict(data: Any, path: Path) -> dict[int, Any]:
@@ -26,6 +33,19 @@ def _im_dict(data: Any, path: Path) -> dict[int, Any]:
     if bad:
         raise InputError(f"expected integer im_id keys, got {bad[0]!r}", path=path)
     return data
+
+
+def _translation_m(value: Any, path: Path, field: str, where: str) -> np.ndarray:
+    """A translation of 3 finite numbers in millimetres, within ``MAX_TRANSLATION_M``, in metres."""
+    t = finite_floats(value, 3, path=path, field=field, where=where) / 1000.0
+    if np.abs(t).max() > MAX_TRANSLATION_M:
+        raise InputError(
+            f"{where}: translation {(t * 1000).tolist()} mm is beyond {MAX_TRANSLATION_M:g} m "
+            "(BOP translations are millimetres)",
+            path=path,
+            field=field,
+        )
+    return t
 
 
 def parse_camera(entry: Any, path: Path, im_id: int) -> Camera:
@@ -47,18 +67,10 @@ def parse_camera(entry: Any, path: Path, im_id: int) -> Camera:
         )
     if "cam_K" not in entry:
         raise InputError(f"{where}: missing (9 floats, row-major 3x3 intrinsics)", path=path, field="cam_K")
-    K = finite_floats(entry["cam_K"], 9, path=path, field="cam_K", where=where).reshape(3, 3)
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0])):
-        raise InputError(
-            f"{where}: expected fx, fy > 0 and last row 0 0 1, got {K.tolist()}", path=path, field="cam_K"
-        )
+    K = parse_intrinsics(entry["cam_K"], path=path, field="cam_K", where=where)
     depth_scale = None
     if entry.get("depth_scale") is not None:
-        depth_scale = require_number(entry["depth_scale"], path=path, field="depth_scale", where=where)
-        if depth_scale <= 0:
-            raise InputError(
-                f"{where}: expected a positive number, got {depth_scale}", path=path, field="depth_scale"
-            )
+        depth_scale = parse_depth_scale(entry["depth_scale"], path=path, where=where)
     has_R, has_t = "cam_R_w2c" in entry, "cam_t_w2c" in entry
     T_world_cam = None
     if has_R != has_t:
@@ -66,7 +78,7 @@ def parse_camera(entry: Any, path: Path, im_id: int) -> Camera:
         raise InputError(f"{where}: cam_R_w2c and cam_t_w2c must be given together", path=path, field=missing)
     if has_R:
         R = parse_rotation(entry["cam_R_w2c"], path=path, field="cam_R_w2c", where=where)
-        t = finite_floats(entry["cam_t_w2c"], 3, path=path, field="cam_t_w2c", where=where) / 1000.0
+        t = _translation_m(entry["cam_t_w2c"], path, "cam_t_w2c", where)
         T_world_cam = invert_pose(make_pose(R, t))
     return Camera(K=K, depth_scale=depth_scale, T_world_cam=T_world_cam)
 
@@ -130,7 +142,7 @@ def read_scene_gt(
                 )
             if _is_placeholder(e["cam_t_m2c"]):
                 continue
-            t = finite_floats(e["cam_t_m2c"], 3, path=path, field="cam_t_m2c", where=where) / 1000.0
+            t = _translation_m(e["cam_t_m2c"], path, "cam_t_m2c", where)
             R = parse_rotation(e["cam_R_m2c"], path=path, field="cam_R_m2c", where=where)
             info = infos[im_id][k] if infos is not None else None
             gts.append(GTInstance(gt_id=k, obj_id=obj_id, T_cam_obj=make_pose(R, t), info=info))

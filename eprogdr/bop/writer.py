@@ -18,21 +18,7 @@ import numpy as np
 from eprogdr.bop.json_io import write_bop_json
 from eprogdr.bop.records import Camera, GTInfo, GTInstance, TestTarget
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, rotation_error
-
-_ROT_TOL = 1e-6
-
-
-def _check_pose(T: np.ndarray, path: Path, field: str, where: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(
-            f"{where}: expected a finite (4, 4) pose, got shape {T.shape}", path=path, field=field
-        )
-    err = float(rotation_error(T[:3, :3]))
-    if not err <= _ROT_TOL:
-        raise InputError(f"{where}: rotation is not orthonormal (error {err:.2e})", path=path, field=field)
-    return T
+from eprogdr.geometry import check_pose, invert_pose
 
 
 def camera_entry(cam: Camera, path: Path, im_id: int) -> dict[str, Any]:
@@ -44,7 +30,7 @@ def camera_entry(cam: Camera, path: Path, im_id: int) -> dict[str, Any]:
     if cam.depth_scale is not None:
         entry["depth_scale"] = float(cam.depth_scale)
     if cam.T_world_cam is not None:
-        T_cam_world = invert_pose(_check_pose(cam.T_world_cam, path, "T_world_cam", where))
+        T_cam_world = invert_pose(check_pose(cam.T_world_cam, path=path, field="T_world_cam", where=where))
         entry["cam_R_w2c"] = T_cam_world[:3, :3].reshape(9)
         entry["cam_t_w2c"] = T_cam_world[:3, 3] * 1000.0
     return entry
@@ -77,7 +63,7 @@ def write_scene_gt(path: str | Path, gt: Mapping[int, Sequence[GTInstance]]) -> 
         im_id = int(im_id)
         entries = []
         for g in _ordered(gts, path, im_id):
-            T = _check_pose(g.T_cam_obj, path, "T_cam_obj", f"im_id {im_id}, gt {g.gt_id}")
+            T = check_pose(g.T_cam_obj, path=path, field="T_cam_obj", where=f"im_id {im_id}, gt {g.gt_id}")
             entries.append(
                 {"cam_R_m2c": T[:3, :3].reshape(9), "cam_t_m2c": T[:3, 3] * 1000.0, "obj_id": int(g.obj_id)}
             )

@@ -8,7 +8,14 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from eprogdr.cli_support import cli_errors, is_rank0, progress_bar, train_with_live_table
+from eprogdr.cli_support import (
+    cli_errors,
+    deprecated,
+    interrupted_exit,
+    is_rank0,
+    progress_bar,
+    train_with_live_table,
+)
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
 
@@ -36,7 +43,9 @@ def train_detector_command(
     init: Path | None = typer.Option(
         None, "--init", help="Start from this detector checkpoint's weights (new optimizer and schedule)."
     ),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the run in --out from its last.pt.", metavar=""
+    ),
 ) -> None:
     """Train the 2D detector on a BOP training split (single process, or under torchrun)."""
     from eprogdr.detector.config import DetectorTrainConfig, load_detector_config
@@ -44,20 +53,23 @@ def train_detector_command(
 
     main = is_rank0()
     console = Console()
-    with cli_errors():
-        cfg = load_detector_config(config) if config is not None else DetectorTrainConfig()
-        result = train_with_live_table(
-            lambda on_log: train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log),
-            label="detector",
-            max_steps=cfg.max_steps,
-            shown=_SHOWN,
-            val_key="val/recall",
-            describe_val=lambda v: (
-                f"val recall@IoU{cfg.val_iou:g} {v['val/recall']:.3f}, precision {v['val/precision']:.3f}"
-            ),
-            console=console,
-            main=main,
-        )
+    try:
+        with cli_errors(out):
+            cfg = load_detector_config(config) if config is not None else DetectorTrainConfig()
+            result = train_with_live_table(
+                lambda on_log: train_detector(cfg, dataset, out, init=init, resume=resume, on_log=on_log),
+                label="detector",
+                max_steps=cfg.max_steps,
+                shown=_SHOWN,
+                val_key="val/recall",
+                describe_val=lambda v: (
+                    f"val recall@IoU{cfg.val_iou:g} {v['val/recall']:.3f}, precision {v['val/precision']:.3f}"
+                ),
+                console=console,
+                main=main,
+            )
+    except KeyboardInterrupt as e:  # SIGINT, and SIGTERM during the loop
+        raise interrupted_exit(e) from None
     if main:
         console.print(
             f"detector: stopped at step {result.step} ({result.stopped}); best validation recall "
@@ -70,14 +82,17 @@ def train_detector_command(
 def detect_command(
     dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder (models/ and the split)."),
     split: str = typer.Option("test", "--split", help="Split folder to detect in."),
-    checkpoint: str = typer.Option(..., "--checkpoint", help="Detector checkpoint file, or 'demo'."),
+    detector: str | None = typer.Option(None, "--detector", help="Detector checkpoint file, or 'demo'."),
     out: Path = typer.Option(..., "--out", help="Detections JSON to write (BOP/GDRNPP format)."),
     score_threshold: float | None = typer.Option(
         None, "--score-threshold", help="Drop detections below this score (default: DetectorOptions')."
     ),
     max_detections: int | None = typer.Option(None, "--max-detections", help="Per image."),
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if available)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file.", metavar=""),
+    checkpoint: str | None = typer.Option(
+        None, "--checkpoint", hidden=True, help="Old spelling of --detector."
+    ),
 ) -> None:
     """Detect the checkpoint's objects in every image of a BOP split; write the detections JSON.
 
@@ -93,8 +108,17 @@ def detect_command(
 
     console = Console()
     with cli_errors(out):
-        ckpt_path = resolve_checkpoint(checkpoint)
-        check_output(out, inputs={"--checkpoint": ckpt_path}, dataset=dataset, overwrite=overwrite)
+        if checkpoint is not None:
+            deprecated("--checkpoint", "--detector")
+            if detector is not None:
+                raise InputError(
+                    "give --detector only (--checkpoint is its old spelling)", field="--checkpoint"
+                )
+            detector = checkpoint
+        if detector is None:
+            raise InputError("give the detector checkpoint (a file, or 'demo')", field="--detector")
+        ckpt_path = resolve_checkpoint(detector)
+        check_output(out, inputs={"--detector": ckpt_path}, dataset=dataset, overwrite=overwrite)
         changes = {
             k: v
             for k, v in (("score_threshold", score_threshold), ("max_detections", max_detections))
@@ -111,7 +135,7 @@ def detect_command(
             raise InputError(
                 "no models/models_info.json: the dataset's objects are unknown", path=ds.models_dir
             )
-        det = Detector.from_checkpoint(checkpoint, device=device, options=options)
+        det = Detector.from_checkpoint(detector, device=device, options=options)
         det.check_objects(known, ds.models_dir)
         records = [r for sid in scene_ids for _, r in sorted(ds.scene(split, sid).images.items())]
         if not records:

@@ -2,7 +2,8 @@
 
 A file holds any subset of ``network``, ``data``, ``optim``, ``losses`` and the top-level fields of
 :class:`DetectorTrainConfig`; unknown keys are refused with their path in the file (``data.flip_prob``),
-by the same loader as the estimator's training config (``eprogdr.train.config``). No torch import.
+by the same loader as the estimator's training config (``eprogdr.config_io``; a file may start from
+another with ``base:``), and every value out of its range is refused before any work. No torch import.
 """
 
 from __future__ import annotations
@@ -11,31 +12,37 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eprogdr.errors import InputError
-from eprogdr.net.weights import check_pretrained
-from eprogdr.train.config import (
+from eprogdr.config_io import (
+    MAX_STEPS,
     OptimConfig,
     Precision,
     build_config,
+    check_int,
     check_loss_weights,
+    check_number,
+    check_object_ids,
     check_precision,
+    check_split,
     config_to_dict,
     read_config,
 )
+from eprogdr.errors import InputError
+from eprogdr.net.weights import check_pretrained
+
+MAX_BATCH_SIZE = 4096
+MAX_INPUT_SIDE = 4096
+MAX_CHANNELS = 4096
+MAX_SEED = 2**32 - 1
 
 
-def _positive_int(obj: Any, *names: str) -> None:
+def _positive_int(obj: Any, *names: str, hi: int | None = None) -> None:
     for name in names:
-        v = getattr(obj, name)
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise InputError(f"expected a positive integer, got {v!r}", field=name)
+        check_int(getattr(obj, name), name, lo=1, hi=hi)
 
 
 def _unit_interval(obj: Any, *names: str) -> None:
     for name in names:
-        v = getattr(obj, name)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
-            raise InputError(f"expected a number in [0, 1], got {v!r}", field=name)
+        check_number(getattr(obj, name), name, ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)
@@ -63,7 +70,7 @@ class DetectorNetConfig:
         object.__setattr__(self, "pretrained", check_pretrained(self.pretrained))
         if self.output_stride not in (4, 8):
             raise InputError(f"expected 4 or 8, got {self.output_stride!r}", field="output_stride")
-        _positive_int(self, "neck_channels", "head_channels")
+        _positive_int(self, "neck_channels", "head_channels", hi=MAX_CHANNELS)
 
 
 @dataclass(frozen=True)
@@ -90,12 +97,10 @@ class DetectorDataConfig:
     shift_jitter: float = 0.1
 
     def __post_init__(self) -> None:
-        _positive_int(self, "input_width", "input_height")
+        _positive_int(self, "input_width", "input_height", hi=MAX_INPUT_SIDE)
         _unit_interval(self, "min_visib_fract", "color_aug_prob", "flip_prob", "shift_jitter")
-        if not 0.0 <= self.scale_jitter < 1.0:
-            raise InputError(f"expected a number in [0, 1), got {self.scale_jitter!r}", field="scale_jitter")
-        if not self.min_box_px >= 0:
-            raise InputError(f"expected a number >= 0, got {self.min_box_px!r}", field="min_box_px")
+        check_number(self.scale_jitter, "scale_jitter", ge=0.0, lt=1.0)
+        check_number(self.min_box_px, "min_box_px", ge=0.0)
 
 
 @dataclass(frozen=True)
@@ -124,7 +129,9 @@ class DetectorTrainConfig:
     recall at IoU ``val_iou`` (the metric of ``best.pt``) and precision. patience: stop after this many
     validations without a better recall (0: never). num_workers: data-loader processes. threads: torch
     intra-op threads per process (0: torch's default). time_limit_min: stop (with a checkpoint) after this
-    many minutes of training in one invocation, 0 = none. object_ids: the classes (default: every model).
+    many minutes of training in one invocation, 0 = none. object_ids: the classes (each must have a model
+    in the dataset; default: every model). batch_size: at most :data:`MAX_BATCH_SIZE`; seed: in
+    [0, 2^32 - 1].
     """
 
     network: DetectorNetConfig = DetectorNetConfig()
@@ -151,18 +158,30 @@ class DetectorTrainConfig:
     object_ids: tuple[int, ...] | None = field(default=None)
 
     def __post_init__(self) -> None:
-        _positive_int(self, "batch_size", "max_steps", "val_every", "checkpoint_every", "log_every")
-        _positive_int(self, "val_max_images")
-        _positive_int(self, "val_scenes")
-        for name in ("patience", "num_workers", "threads", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise InputError(f"expected an integer >= 0, got {v!r}", field=name)
+        if not isinstance(self.optimizer, str) or not self.optimizer.strip():
+            raise InputError(f"expected a timm optimizer name, got {self.optimizer!r}", field="optimizer")
+        check_int(self.batch_size, "batch_size", lo=1, hi=MAX_BATCH_SIZE)
+        for name in ("max_steps", "val_every", "checkpoint_every", "log_every"):
+            check_int(getattr(self, name), name, lo=1, hi=MAX_STEPS)
+        check_int(self.patience, "patience", lo=0, hi=MAX_STEPS)
+        check_int(self.val_max_images, "val_max_images", lo=1, hi=10**6)
+        if isinstance(self.val_scenes, int) and not isinstance(self.val_scenes, bool) and self.val_scenes < 1:
+            raise InputError(
+                f"expected the number of scenes held out for validation (>= 1), got {self.val_scenes}: "
+                "training validates on scenes it does not train on",
+                field="val_scenes",
+            )
+        check_int(self.val_scenes, "val_scenes", lo=1, hi=10**6)
+        check_int(self.num_workers, "num_workers", lo=0, hi=256)
+        check_int(self.threads, "threads", lo=0, hi=4096)
+        check_int(self.seed, "seed", lo=0, hi=MAX_SEED)
         check_precision(self.precision)
-        if not 0.0 < self.val_iou <= 1.0:
-            raise InputError(f"expected a number in (0, 1], got {self.val_iou!r}", field="val_iou")
-        if not self.time_limit_min >= 0:
-            raise InputError(f"expected a number >= 0, got {self.time_limit_min!r}", field="time_limit_min")
+        if not isinstance(self.channels_last, bool):
+            raise InputError(f"expected true or false, got {self.channels_last!r}", field="channels_last")
+        check_number(self.val_iou, "val_iou", gt=0.0, le=1.0)
+        check_number(self.time_limit_min, "time_limit_min", ge=0.0)
+        check_split(self.split)
+        check_object_ids(self.object_ids)
         s = self.network.output_stride
         for name in ("input_width", "input_height"):
             if getattr(self.data, name) % s:

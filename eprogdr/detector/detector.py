@@ -18,17 +18,18 @@ import numpy as np
 import torch
 
 from eprogdr.bop.detections import Detection
-from eprogdr.detector.config import detector_config_from_mapping
+from eprogdr.checkpoints import DEMO, DETECTOR, resolve
+from eprogdr.checkpoints.contents import read_detector_checkpoint
+from eprogdr.checkpoints.io import export_checkpoint as _export_checkpoint
+from eprogdr.checkpoints.io import load_weights
 from eprogdr.detector.model import CenterNet
 from eprogdr.detector.targets import decode, letterbox
+from eprogdr.devices import resolve_device
 from eprogdr.errors import InputError
-from eprogdr.train.checkpoint import checkpoint_path, load_checkpoint, load_weights, save_inference_copy
 
-DEMO = "demo"
-"""Name of the shipped detector of the built-in demo objects (``eprogdr/checkpoints/demo_detector.pt``)."""
-_PACKAGED = {DEMO: "demo_detector.pt"}
-KIND = "detector"
-"""The ``kind`` field of a detector checkpoint (estimator checkpoints have none)."""
+KIND = DETECTOR
+"""The ``kind`` field of a detector checkpoint (estimator checkpoints: ``"estimator"``, or none in older
+ones)."""
 
 
 @dataclass(frozen=True)
@@ -63,8 +64,8 @@ class DetectorOptions:
 
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
-    """A checkpoint path, or the packaged file of a shipped name (``"demo"``)."""
-    return checkpoint_path(path_or_name, _PACKAGED)
+    """A checkpoint path, or the packaged file of a shipped name (``"demo"``; ``eprogdr.checkpoints``)."""
+    return resolve(DETECTOR, path_or_name)
 
 
 def check_image(image: np.ndarray) -> np.ndarray:
@@ -95,7 +96,7 @@ class Detector:
         options: DetectorOptions | None = None,
         device: str | torch.device = "cpu",
     ):
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         self.model = model.eval().to(self.device)
         self.obj_ids = tuple(int(o) for o in obj_ids)
         if len(self.obj_ids) != model.num_classes:
@@ -116,34 +117,21 @@ class Detector:
     ) -> Detector:
         """Load a ``train-detector`` checkpoint (``best.pt``/``last.pt``), an exported one, or ``"demo"``.
 
-        device: default CUDA when available, else CPU. Float16 weights are loaded as float32.
+        device: default CUDA when available, else CPU; one this machine lacks (``"cuda"`` without a GPU,
+        ``"meta"``, a bogus name) is refused before the checkpoint is read (``eprogdr.devices``).
+        Float16 weights are loaded as float32.
         """
+        device = resolve_device(device)
         path = resolve_checkpoint(path_or_name)
         if path_or_name == DEMO and not path.is_file():
             raise InputError(
                 "the demo detector is not installed (eprogdr/checkpoints/demo_detector.pt)", path=path
             )
-        ckpt = load_checkpoint(path)
-        if ckpt.get("kind") != KIND:
-            raise InputError(
-                f"not a detector checkpoint (kind {ckpt.get('kind')!r}, expected {KIND!r}; an estimator "
-                "checkpoint goes to Estimator.from_checkpoint)",
-                path=path,
-            )
-        try:
-            config = detector_config_from_mapping(ckpt["config"])
-            obj_ids = [int(o) for o in ckpt["obj_ids"]]
-            state = ckpt["model"]
-        except (KeyError, TypeError) as e:
-            raise InputError(f"checkpoint lacks the detector's fields ({e})", path=path) from None
-        except InputError as e:
-            raise InputError(f"its config is invalid ({e})", path=path) from None
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
+        ck = read_detector_checkpoint(path)  # every field checked, an estimator checkpoint named
         # the checkpoint's weights (and input normalisation) replace any pretrained ones: nothing to load
-        model = CenterNet(config.network, len(obj_ids), load_pretrained=False)
-        load_weights(model, state, path)
-        return cls(model, obj_ids, (config.data.input_width, config.data.input_height), options, device)
+        model = CenterNet(ck.network, len(ck.obj_ids), load_pretrained=False)
+        load_weights(model, ck.state, path)
+        return cls(model, ck.obj_ids, ck.input_wh, options, device)
 
     def check_objects(self, obj_ids: Sequence[int], where: str | Path | None = None) -> None:
         """Refuse a detector with objects that are not among ``obj_ids`` (e.g. a dataset's models)."""
@@ -225,12 +213,9 @@ class Detector:
 
 
 def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) -> None:
-    """A weights-only inference checkpoint of a ``train-detector`` checkpoint (float16 by default)."""
-    ckpt = load_checkpoint(src)
-    if ckpt.get("kind") != KIND:
-        raise InputError(f"not a detector checkpoint (kind {ckpt.get('kind')!r})", path=src)
-    keep = ("kind", "config", "obj_ids", "step", "best", "train_seconds", "train_images_per_s")
-    save_inference_copy(ckpt, dst, keep, half=half)
+    """A weights-only inference checkpoint of a ``train-detector`` checkpoint (float16 by default), with
+    its kind; an estimator checkpoint is refused (``eprogdr.checkpoints.io`` exports either kind)."""
+    _export_checkpoint(src, dst, half=half, kind=DETECTOR)
 
 
 __all__ = ["DEMO", "Detector", "DetectorOptions", "check_image", "export_checkpoint", "resolve_checkpoint"]

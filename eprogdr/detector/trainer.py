@@ -19,6 +19,8 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 
 from eprogdr.bop.dataset import BopDataset, load_rgb
+from eprogdr.checkpoints.contents import obj_ids_of
+from eprogdr.checkpoints.io import load_checkpoint, load_weights
 from eprogdr.detector.config import DetectorTrainConfig, detector_config_from_mapping, detector_config_to_dict
 from eprogdr.detector.dataset import DetectorDataset
 from eprogdr.detector.detector import KIND, Detector, DetectorOptions
@@ -26,10 +28,17 @@ from eprogdr.detector.losses import detector_loss
 from eprogdr.detector.model import CenterNet
 from eprogdr.detector.recall import detection_recall
 from eprogdr.errors import InputError
-from eprogdr.train.checkpoint import load_checkpoint, load_weights
 from eprogdr.train.distributed import DistInfo, init_distributed, shutdown
 from eprogdr.train.holdout import evenly_spaced, held_out_scenes
-from eprogdr.train.run import OnLog, TrainingRun, create_optimizer, open_run_dir, optimizer_step, to_device
+from eprogdr.train.run import (
+    OnLog,
+    TrainingRun,
+    check_init_network,
+    create_optimizer,
+    open_run_dir,
+    optimizer_step,
+    to_device,
+)
 from eprogdr.train.schedule import lr_factor
 
 VAL_BATCH = 8
@@ -110,6 +119,8 @@ def train_detector(
     init: a detector checkpoint whose weights start the run (a fresh optimizer and schedule; the same
     objects and network). resume: continue the run in ``run_dir`` from its ``last.pt``.
     """
+    if not isinstance(config, DetectorTrainConfig):
+        raise InputError(f"expected a DetectorTrainConfig, got {type(config).__name__}", field="config")
     info = init_distributed()
     try:
         return _train(config, Path(dataset_dir), Path(run_dir), init, resume, on_log, info)
@@ -118,27 +129,38 @@ def train_detector(
 
 
 def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log, info: DistInfo):
-    ckpt = open_run_dir(run_dir, resume)
+    inputs = {"--dataset": dataset_dir, "--init": None if resume else init}
+    ckpt = open_run_dir(run_dir, resume, dataset=dataset_dir, inputs=inputs)
     init_ckpt = load_checkpoint(init) if init is not None and ckpt is None else None
     if init_ckpt is not None and init_ckpt.get("kind") != KIND:
         raise InputError("--init: not a detector checkpoint", path=init)
     if ckpt is not None:
         if ckpt.get("kind") != KIND:
             raise InputError("--resume: last.pt is not a detector run", path=run_dir / "last.pt")
-        config = detector_config_from_mapping(ckpt["config"])
-    if config.threads:
-        torch.set_num_threads(config.threads)
+        try:
+            config = detector_config_from_mapping(ckpt["config"])
+        except (KeyError, InputError) as e:
+            raise InputError(
+                f"--resume: the run's config is invalid ({e})", path=run_dir / "last.pt"
+            ) from None
+    if init_ckpt is not None:
+        check_init_network(init_ckpt.get("config"), config.network, init)
+    if config.batch_size % info.world_size:
+        raise InputError(
+            f"the global batch {config.batch_size} does not split over {info.world_size} processes",
+            field="batch_size",
+        )
     ds = BopDataset(dataset_dir)
     known = ds.model_ids()
     if known is None:
         raise InputError("the dataset has no models/models_info.json (the object list)", path=ds.models_dir)
     obj_ids = tuple(config.object_ids) if config.object_ids else tuple(sorted(known))
-    if ckpt is not None and tuple(int(o) for o in ckpt["obj_ids"]) != obj_ids:
+    if ckpt is not None and obj_ids_of(ckpt, run_dir / "last.pt") != obj_ids:
         raise InputError(
             f"--resume: last.pt is for objects {list(ckpt['obj_ids'])}, the dataset's are {list(obj_ids)}",
             path=run_dir / "last.pt",
         )
-    if init_ckpt is not None and tuple(int(o) for o in init_ckpt["obj_ids"]) != obj_ids:
+    if init_ckpt is not None and obj_ids_of(init_ckpt, init) != obj_ids:
         raise InputError(
             f"--init: the checkpoint is for objects {list(init_ckpt['obj_ids'])}, the run for "
             f"{list(obj_ids)}",
@@ -148,6 +170,8 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
     if missing:
         raise InputError(f"objects {missing} have no model in {ds.models_dir}", field="object_ids")
     train_scenes, val_scenes = held_out_scenes(ds, config.split, config.val_scenes)
+    if config.threads:
+        torch.set_num_threads(config.threads)
     s = config.network.output_stride
     train_set = DetectorDataset(
         ds, config.split, obj_ids, config.data, s, scene_ids=train_scenes, train=True, seed=config.seed
@@ -200,35 +224,36 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
             "stopped": finished,
         }
 
-    stopped = "max_steps"
-    model.train()
-    for batch in run.batches(train_set, config.batch_size, config.seed, config.num_workers):
-        image = batch["image"]
-        if config.channels_last:
-            image = image.contiguous(memory_format=torch.channels_last)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bfloat16"):
-            out = ddp(image)
-        loss, terms = detector_loss(config.losses, out, batch)
-        grad_norm = optimizer_step(loss, params, optimizer, scheduler, config.optim.grad_clip)
-        run.step_done(batch["image"].shape[0])
-        if run.is_log_step(config.log_every):
-            run.log(run.train_values(loss, terms, scheduler.get_last_lr()[0], grad_norm))
-        if config.time_limit_min:
-            # rank 0's clock decides for every process, so that no process waits on a stopped one
-            over = torch.tensor(float(run.over_time(config.time_limit_min)), device=device)
-            if info.world_size > 1:
-                torch.distributed.broadcast(over, 0)
-            if over.item():
-                stopped = "time_limit"
-        # validated at the last step too when the time limit stops the run, so best.pt sees the last weights
-        if run.step % config.val_every == 0 or run.step == config.max_steps or stopped == "time_limit":
-            metrics = validate_detector(model, ds, val_full, config, device) if info.is_main else None
-            run.validated(metrics, "val/recall", "val/best_recall", payload)
-            if config.patience and run.bad_validations >= config.patience:
-                stopped = "early_stop"
-        elif run.step % config.checkpoint_every == 0:
-            run.checkpoint(payload())
-        if stopped != "max_steps":
-            break
-    run.finish(payload(finished=stopped != "time_limit"), stopped, "best_val_recall")
+    with run.interrupts():
+        stopped = "max_steps"
+        model.train()
+        for batch in run.batches(train_set, config.batch_size, config.seed, config.num_workers):
+            image = batch["image"]
+            if config.channels_last:
+                image = image.contiguous(memory_format=torch.channels_last)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bfloat16"):
+                out = ddp(image)
+            loss, terms = detector_loss(config.losses, out, batch)
+            grad_norm = optimizer_step(loss, params, optimizer, scheduler, config.optim.grad_clip)
+            run.step_done(batch["image"].shape[0])
+            if run.is_log_step(config.log_every):
+                run.log(run.train_values(loss, terms, scheduler.get_last_lr()[0], grad_norm))
+            if config.time_limit_min:
+                # rank 0's clock decides for every process, so that no process waits on a stopped one
+                over = torch.tensor(float(run.over_time(config.time_limit_min)), device=device)
+                if info.world_size > 1:
+                    torch.distributed.broadcast(over, 0)
+                if over.item():
+                    stopped = "time_limit"
+            # validated at the last step too when the time limit stops the run: best.pt sees the last weights
+            if run.step % config.val_every == 0 or run.step == config.max_steps or stopped == "time_limit":
+                metrics = validate_detector(model, ds, val_full, config, device) if info.is_main else None
+                run.validated(metrics, "val/recall", "val/best_recall", payload)
+                if config.patience and run.bad_validations >= config.patience:
+                    stopped = "early_stop"
+            elif run.step % config.checkpoint_every == 0:
+                run.checkpoint(payload())
+            if stopped != "max_steps":
+                break
+        run.finish(payload(finished=stopped != "time_limit"), stopped, "best_val_recall")
     return DetectorTrainResult(run_dir, run.step, stopped, run.best, run.images_per_s(), run.wait_fraction())

@@ -11,7 +11,7 @@ from rich.console import Console
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.bop.detections import read_detections_json
 from eprogdr.bop.results import write_results_csv
-from eprogdr.cli_support import cli_errors, progress_bar
+from eprogdr.cli_support import cli_errors, deprecated, progress_bar
 from eprogdr.distribution import save_distributions
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
@@ -20,20 +20,29 @@ from eprogdr.output_paths import check_output
 def predict_command(
     dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder (models/ and the split)."),
     split: str = typer.Option("test", "--split", help="Split folder to estimate."),
-    checkpoint: str = typer.Option(..., "--checkpoint", help="Estimator checkpoint file, or 'demo'."),
-    detections: str = typer.Option(
-        "gt", "--detections", help="'gt' (ground-truth boxes) or a detections JSON."
+    estimator: str | None = typer.Option(None, "--estimator", help="Estimator checkpoint file, or 'demo'."),
+    detections: str | None = typer.Option(
+        None, "--detections", help="A BOP/GDRNPP detections JSON (default: the ground-truth boxes)."
+    ),
+    gt_boxes: bool = typer.Option(
+        False, "--gt-boxes", help="Ground-truth boxes (the default without --detections).", metavar=""
     ),
     out: Path = typer.Option(..., "--out", help="Distribution file to write (.npz)."),
     results: Path | None = typer.Option(
         None, "--results", help="Also write the modes as a BOP19 results CSV."
     ),
     depth: bool = typer.Option(
-        False, "--depth/--no-depth", help="Refine translations with the depth images."
+        True, "--depth/--no-depth", help="Refine with depth where the images have it.", metavar=""
     ),
-    num_samples: int = typer.Option(512, "--num-samples", help="AMIS samples per detection."),
+    samples: int = typer.Option(512, "--samples", help="Pose samples per detection (AMIS)."),
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if available)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing output files."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing output files.", metavar=""),
+    checkpoint: str | None = typer.Option(
+        None, "--checkpoint", hidden=True, help="Old spelling of --estimator."
+    ),
+    num_samples: int | None = typer.Option(
+        None, "--num-samples", hidden=True, help="Old spelling of --samples."
+    ),
 ) -> None:
     """Estimate a pose distribution for every detection of a BOP split."""
     # torch and timm: only when the command runs
@@ -42,7 +51,10 @@ def predict_command(
 
     console = Console()
     with cli_errors(out):
-        det_path = None if detections == "gt" else Path(detections)
+        estimator, detections, gt_boxes, samples = _predict_vocabulary(
+            estimator, checkpoint, detections, gt_boxes, samples, num_samples
+        )
+        det_path = None if gt_boxes else Path(detections)
         inputs = {"--detections": det_path}
         check_output(out, inputs=inputs, dataset=dataset, overwrite=overwrite)
         if results is not None:
@@ -53,7 +65,7 @@ def predict_command(
         dets = read_detections_json(det_path) if det_path is not None else None
         models = ds.models()
         est = Estimator.from_checkpoint(
-            checkpoint, device=device, models=models, options=EstimatorOptions(num_samples=num_samples)
+            estimator, device=device, models=models, options=EstimatorOptions(num_samples=samples)
         )
         est.check_models(models, ds.models_dir)
         t0 = time.perf_counter()
@@ -66,6 +78,7 @@ def predict_command(
                 dets,
                 use_depth=depth,
                 on_image=lambda k, n: progress.update(task, completed=k, total=n),
+                source=det_path,
             )
         save_distributions(out, pred.distributions)
         if results is not None:
@@ -86,16 +99,49 @@ def predict_command(
         )
 
 
-def export_command(
-    checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint (a run's best.pt)."),
-    out: Path = typer.Option(..., "--out", help="Inference checkpoint to write (.pt)."),
-    full_precision: bool = typer.Option(False, "--float32", help="Keep float32 weights (default float16)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
-) -> None:
-    """Write a weights-only inference checkpoint (no optimizer state; float16 weights by default)."""
-    from eprogdr.estimator.estimator import export_checkpoint
+def _predict_vocabulary(
+    estimator: str | None,
+    checkpoint: str | None,
+    detections: str | None,
+    gt_boxes: bool,
+    samples: int,
+    num_samples: int | None,
+) -> tuple[str, str | None, bool, int]:
+    """(estimator, detections, gt_boxes, samples) of ``predict``'s options, the old spellings
+    (``--checkpoint``, ``--detections gt``, ``--num-samples``) taken with a deprecation note."""
+    if checkpoint is not None:
+        deprecated("--checkpoint", "--estimator")
+        if estimator is not None:
+            raise InputError("give --estimator only (--checkpoint is its old spelling)", field="--checkpoint")
+        estimator = checkpoint
+    if estimator is None:
+        raise InputError("give the estimator checkpoint (a file, or 'demo')", field="--estimator")
+    if detections == "gt":
+        deprecated("--detections gt", "--gt-boxes")
+        detections, gt_boxes = None, True
+    if detections is not None and gt_boxes:
+        raise InputError("give one of --detections and --gt-boxes", field="--gt-boxes")
+    if num_samples is not None:
+        deprecated("--num-samples", "--samples")
+        samples = num_samples
+    return estimator, detections, detections is None, samples
 
-    with cli_errors():
+
+def export_command(
+    checkpoint: Path = typer.Option(
+        ..., "--checkpoint", help="Training checkpoint of the estimator or the detector (a run's best.pt)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Inference checkpoint to write (.pt)."),
+    full_precision: bool = typer.Option(
+        False, "--float32", help="Keep float32 weights (default float16).", metavar=""
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file.", metavar=""),
+) -> None:
+    """Write a weights-only inference checkpoint (no optimizer state; float16 weights by default) of an
+    estimator or a detector checkpoint; it keeps the checkpoint's kind."""
+    from eprogdr.checkpoints.io import export_checkpoint
+
+    with cli_errors(out):
         check_output(out, inputs={"--checkpoint": checkpoint}, overwrite=overwrite)
-        export_checkpoint(checkpoint, out, half=not full_precision)
-    Console().print(f"{out} ({out.stat().st_size / 2**20:.1f} MiB)", markup=False, highlight=False)
+        kind = export_checkpoint(checkpoint, out, half=not full_precision)
+    Console().print(f"{out} ({kind}, {out.stat().st_size / 2**20:.1f} MiB)", markup=False, highlight=False)

@@ -17,7 +17,7 @@ it in place of the simulator. Device-agnostic: the network and the PnP run on ``
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -25,14 +25,20 @@ from typing import Literal
 import numpy as np
 import torch
 
-from eprogdr.bop.dataset import load_depth, load_rgb
 from eprogdr.bop.detections import Detection
+from eprogdr.bop.images import check_depth_metres, median_depth, unit_of
 from eprogdr.bop.records import ImageRecord, ObjectModel
+from eprogdr.checkpoints import DEMO, ESTIMATOR, resolve
+from eprogdr.checkpoints.contents import read_estimator_checkpoint
+from eprogdr.checkpoints.io import export_checkpoint as _export_checkpoint
+from eprogdr.checkpoints.io import load_weights
 from eprogdr.data.crop import check_box_in_image, inference_crop
 from eprogdr.data.roi_dataset import crop_inputs
+from eprogdr.devices import resolve_device
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.estimator.depth_refine import depth_refine_translation
+from eprogdr.geometry import check_intrinsics
 from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.distribution import (
     DepthPrior,
@@ -43,12 +49,11 @@ from eprogdr.pnp.distribution import (
     posterior_mode,
 )
 from eprogdr.pnp.solve import solve_pnp
-from eprogdr.train.checkpoint import checkpoint_path, load_checkpoint, load_weights, save_inference_copy
-from eprogdr.train.config import config_from_mapping
 
-DEMO = "demo"
-"""Name of the shipped checkpoint of the built-in demo objects (``eprogdr/checkpoints/``)."""
-_PACKAGED = {DEMO: "demo_estimator.pt"}
+DEPTH_UNIT_FACTOR = 5.0
+"""A depth whose median reading inside the boxes is more than this many times the farthest the objects
+can be for their boxes (``box_depth_range``) is in another unit: in metres it is about 0.4 (the bound is
+loose), in millimetres about 400; a background 5 times beyond that bound is 12 times the objects' depth."""
 
 
 @dataclass(frozen=True)
@@ -93,8 +98,8 @@ class EstimatorOptions:
 
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
-    """A checkpoint path, or the packaged file of a shipped name (``"demo"``)."""
-    return checkpoint_path(path_or_name, _PACKAGED)
+    """A checkpoint path, or the packaged file of a shipped name (``"demo"``; ``eprogdr.checkpoints``)."""
+    return resolve(ESTIMATOR, path_or_name)
 
 
 def mask_probability(raw: torch.Tensor) -> torch.Tensor:
@@ -117,6 +122,7 @@ class Estimator:
         device: torch.device,
         models: Mapping[int, ObjectModel] | None = None,
     ):
+        device = resolve_device(device)
         self.model = model.eval().to(device)
         self.obj_ids = tuple(int(o) for o in obj_ids)
         self.class_index = {o: i for i, o in enumerate(self.obj_ids)}
@@ -137,23 +143,19 @@ class Estimator:
     ) -> Estimator:
         """Load a training checkpoint (``best.pt``/``last.pt``) or an exported one, or ``"demo"``.
 
-        device: default CUDA when available, else CPU. models: the object models, needed for depth
-        refinement (the demo checkpoint defaults to the built-in demo objects).
+        device: default CUDA when available, else CPU; one this machine lacks (``"cuda"`` without a GPU,
+        ``"meta"``, a bogus name) is refused before the checkpoint is read (``eprogdr.devices``).
+        models: the object models, needed for depth refinement (the demo checkpoint defaults to the
+        built-in demo objects).
         """
+        device = resolve_device(device)
         path = resolve_checkpoint(path_or_name)
-        ckpt = load_checkpoint(path)
-        try:
-            config = config_from_mapping(ckpt["config"])
-            obj_ids = [int(o) for o in ckpt["obj_ids"]]
-            state = ckpt["model"]
-            n_train = int(ckpt["n_train_points"])
-        except (KeyError, TypeError) as e:
-            raise InputError(f"checkpoint lacks the estimator's fields ({e})", path=path) from None
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
+        ck = read_estimator_checkpoint(path)  # every field checked, a detector checkpoint named
+        obj_ids = list(ck.obj_ids)
         n = len(obj_ids)
-        model = EProGDR(config.network, np.zeros((n, 3)), np.ones((n, 3)), load_pretrained=False)
-        load_weights(model, state, path)
+        # the weights come from the checkpoint: no pretrained weights are fetched or read
+        model = EProGDR(ck.network, np.zeros((n, 3)), np.ones((n, 3)), load_pretrained=False)
+        load_weights(model, ck.state, path)
         if models is None and path_or_name == DEMO:
             from eprogdr.synth.objects import demo_object
 
@@ -161,10 +163,10 @@ class Estimator:
         return cls(
             model,
             obj_ids,
-            n_train,
-            config.data.pad,
+            ck.n_train_points,
+            ck.pad,
             options or EstimatorOptions(),
-            torch.device(device),
+            device,
             models,
         )
 
@@ -189,25 +191,84 @@ class Estimator:
                     path=where,
                 )
 
-    def _check_image(self, image: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _check_image(
+        self, image: np.ndarray, K: np.ndarray, image_path: str | Path | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InputError(
-                f"expected an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}", field="image"
+                f"expected an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}",
+                path=image_path,
+                field="image",
             )
-        K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise InputError("expected finite (3, 3) intrinsics with fx, fy > 0", field="K")
         H, W = image.shape[:2]
-        # A real principal point lies near the image centre; one outside the middle half means K was
-        # calibrated for another resolution (a resized or cropped image), which would put every pose off.
-        if not (0.25 * W < K[0, 2] < 0.75 * W and 0.25 * H < K[1, 2] < 0.75 * H):
-            raise InputError(
-                f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside the middle of the {W}x{H} "
-                "image: the intrinsics are for another image size",
-                field="K",
-            )
+        # The one intrinsics rule (eprogdr.geometry), which the image-set loader applies up front too:
+        # focal lengths, skew, and the principal point in the middle half of the image.
+        K = check_intrinsics(K, (W, H), path=image_path, field="K")
         return image, K
+
+    def check_detections(
+        self, detections: Sequence[Detection], image_wh: tuple[int, int], image_path: str | Path | None = None
+    ) -> None:
+        """Refuse detections of objects the checkpoint does not know, or boxes off the image (naming the
+        image's file ``image_path`` when given)."""
+        for i, d in enumerate(detections):
+            if d.obj_id not in self.class_index:
+                raise InputError(
+                    f"detection {i}: obj_id {d.obj_id} is not one the checkpoint was trained for "
+                    f"({list(self.obj_ids)})",
+                    path=image_path,
+                    field="detections",
+                )
+            try:
+                check_box_in_image(np.asarray(d.bbox), image_wh, field=f"detections[{i}].bbox")
+            except InputError as e:
+                if image_path is None:
+                    raise
+                raise InputError(e.detail, path=image_path, field=e.field) from None
+
+    def check_depth(
+        self,
+        depth: np.ndarray,
+        image_wh: tuple[int, int],
+        K: np.ndarray,
+        detections: Sequence[Detection],
+        image_path: str | Path | None = None,
+    ) -> np.ndarray:
+        """The depth (H, W) as float32 metres, or InputError: of the image's size, finite, >= 0, a
+        plausible median (``eprogdr.bop.images.check_depth_metres``), and within reach of the boxes: the
+        median reading inside the boxes at most ``DEPTH_UNIT_FACTOR`` times the farthest an object of
+        its size can be for its box and K (:meth:`depth_range`). A depth in millimetres fails it."""
+        depth = np.asarray(depth, dtype=np.float32)
+        W, H = image_wh
+        if depth.shape != (H, W):
+            raise InputError(
+                f"expected the image's size {(H, W)}, got {depth.shape}", path=image_path, field="depth"
+            )
+        check_depth_metres(depth, path=image_path, field="depth")
+        if not detections:
+            return depth
+        Kb = torch.as_tensor(K, dtype=torch.float64)[None].expand(len(detections), 3, 3)
+        rng = self.depth_range(detections, Kb)
+        ratio, factor = [], []
+        for d, z_min, z_max in zip(detections, rng.z_min.tolist(), rng.z_max.tolist(), strict=True):
+            x, y, w, h = d.bbox
+            x0, y0 = max(int(np.floor(x)), 0), max(int(np.floor(y)), 0)
+            x1, y1 = min(int(np.ceil(x + w)), W), min(int(np.ceil(y + h)), H)
+            m = median_depth(depth[y0:y1, x0:x1])
+            if m is not None:
+                ratio.append(m / z_max)
+                factor.append(m / float(np.sqrt(z_min * z_max)))
+        if ratio and float(np.median(ratio)) > DEPTH_UNIT_FACTOR:
+            r = float(np.median(ratio))
+            raise InputError(
+                f"depth looks like {unit_of(float(np.median(factor)))}: the median reading in the boxes is "
+                f"{r:.0f} times the farthest objects of their size can be for their boxes; depth must be "
+                "metres",
+                path=image_path,
+                field="depth",
+            )
+        return depth
 
     # --------------------------------------------------------------------------------------- inference
 
@@ -215,15 +276,9 @@ class Estimator:
     def forward(self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection]):
         """Network outputs and crops for the detections of one image (validated)."""
         H, W = image.shape[:2]
+        self.check_detections(detections, (W, H))
         crops, items = [], []
-        for i, d in enumerate(detections):
-            if d.obj_id not in self.class_index:
-                raise InputError(
-                    f"detection {i}: obj_id {d.obj_id} is not one the checkpoint was trained for "
-                    f"({list(self.obj_ids)})",
-                    field="detections",
-                )
-            check_box_in_image(np.asarray(d.bbox), (W, H), field=f"detections[{i}].bbox")
+        for d in detections:
             crop = inference_crop(np.asarray(d.bbox), (W, H), self.pad)
             crops.append(crop)
             items.append(
@@ -244,32 +299,38 @@ class Estimator:
         K: np.ndarray,
         detections: Sequence[Detection],
         depth: np.ndarray | None = None,
+        *,
+        image_path: str | Path | None = None,
+        on_batch: Callable[[int, int], None] | None = None,
     ) -> list[PoseDistribution | None]:
         """One :class:`PoseDistribution` of ``T_cam_obj`` per detection, in order ([] for none).
 
         ``None`` where a detection's correspondences give no valid pose (``options.on_invalid``).
 
-        image (H, W, 3) uint8 RGB; K (3, 3); detections: boxes ``(x, y, w, h)`` px with obj_id and score;
-        depth (H, W) metres (0 = no reading), optional.
+        image (H, W, 3) uint8 RGB; K (3, 3) (``eprogdr.geometry.check_intrinsics``); detections: boxes
+        ``(x, y, w, h)`` px with obj_id and score; depth (H, W) metres (0 = no reading), optional, checked
+        by :meth:`check_depth` (a depth in millimetres is refused). Everything is checked before the
+        first forward. image_path: the image's file, named in those errors. on_batch(done, total): called
+        after each batch of ``options.max_batch`` detections (the progress of an image with many boxes).
         """
-        image, K = self._check_image(image, K)
+        image, K = self._check_image(image, K, image_path)
         detections = list(detections)
         if not detections:
             return []
+        H, W = image.shape[:2]
+        self.check_detections(detections, (W, H), image_path)
         if depth is not None:
-            depth = np.asarray(depth, dtype=np.float32)
-            if depth.shape != image.shape[:2]:
-                raise InputError(
-                    f"expected the image's size {image.shape[:2]}, got {depth.shape}", field="depth"
-                )
             if self.models is None:
                 raise InputError(
                     "depth refinement renders the objects: build the estimator with models=", field="models"
                 )
+            depth = self.check_depth(depth, (W, H), K, detections, image_path)
         out_all: list[PoseDistribution | None] = []
         step = self.options.max_batch
         for start in range(0, len(detections), step):
             out_all += self._predict_chunk(image, K, detections[start : start + step], depth, start)
+            if on_batch is not None:
+                on_batch(len(out_all), len(detections))
         return out_all
 
     def _predict_chunk(self, image, K, detections, depth, offset: int) -> list[PoseDistribution | None]:
@@ -362,25 +423,16 @@ class Estimator:
             raise InputError(
                 "the estimator needs detections (a detector's or ground-truth boxes)", field="detections"
             )
-        depth = load_depth(record) if record.depth_path is not None and self.models is not None else None
-        dists = self.predict(load_rgb(record), record.camera.K, detections, depth)
-        return [DetectionDistribution(record.scene_id, record.im_id, d) for d in dists if d is not None]
+        from eprogdr.estimator.dataset_predict import estimate_image
+
+        return estimate_image(self, record, detections, use_depth=self.models is not None).distributions
 
 
 def export_checkpoint(src: str | Path, dst: str | Path, *, half: bool = True) -> None:
-    """A weights-only inference checkpoint of a training checkpoint (no optimizer; float16 by default)."""
-    ckpt = load_checkpoint(src)
-    keep = (
-        "config",
-        "phase",
-        "obj_ids",
-        "n_train_points",
-        "step",
-        "best",
-        "train_images_per_s",
-        "train_seconds",
-    )
-    save_inference_copy(ckpt, dst, keep, half=half)
+    """A weights-only inference checkpoint of an estimator training checkpoint (no optimizer; float16 by
+    default), keeping its kind; a detector checkpoint is refused (``eprogdr.checkpoints.io`` exports
+    either kind)."""
+    _export_checkpoint(src, dst, half=half, kind=ESTIMATOR)
 
 
 __all__ = ["DEMO", "Estimator", "EstimatorOptions", "export_checkpoint", "resolve_checkpoint"]

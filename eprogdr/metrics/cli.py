@@ -23,7 +23,7 @@ def eval_command(
     split: str = typer.Option("test", "--split", help="Split folder to evaluate on."),
     results: Path = typer.Option(..., "--results", help="BOP19 results CSV."),
     out: Path | None = typer.Option(None, "--out", help="Write the scores as JSON here."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file.", metavar=""),
 ) -> None:
     """Score a BOP19 results CSV: AR (VSD, MSSD, MSPD) and ADD(-S) 0.1d, per object and overall."""
     console = Console()
@@ -46,7 +46,7 @@ def gt_results_command(
     dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder."),
     split: str = typer.Option("test", "--split", help="Split folder whose ground truth to write."),
     out: Path = typer.Option(..., "--out", help="Results CSV to write."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file.", metavar=""),
 ) -> None:
     """Write the ground truth of a split's targets as a BOP19 results CSV (score 1, time -1)."""
     with cli_errors():

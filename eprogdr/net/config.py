@@ -13,6 +13,9 @@ HeadInit = Literal["gdrnpp", "torch"]
 with std 0.001 as GDRNPP; ``torch``, PyTorch's default (Kaiming-uniform). Under Adam-type optimizers a
 step moves every weight by about the learning rate, so weights of 0.001 in front of a scale-invariant
 GroupNorm change direction almost completely at each step until they have grown: ``docs/training.md``."""
+MAX_INPUT_RES = 2048
+MAX_CHANNELS = 4096
+MAX_REGIONS = 1024
 
 
 @dataclass(frozen=True)
@@ -22,8 +25,10 @@ class NetworkConfig:
     backbone: a timm model name (``convnext_base`` as GDRNPP on GPU; ``tf_efficientnet_lite0`` on CPU);
     pretrained: the weights it starts from (``eprogdr.net.backbone``): None (random), a package-shipped
     ImageNet checkpoint (``efficientnet-lite0``/``1``/``2``), ``timm`` (timm's hub) or a state-dict path.
-    input_res / output_res: crop and dense-map sizes (256 / 64 published). head_channels: the geometry
-    head's width (256 published). pnp_channels: Patch-PnP's conv width (128 published).
+    input_res / output_res: crop and dense-map sizes (256 / 64 published; output_res = input_res / 4).
+    head_channels: the geometry head's width (256 published). pnp_channels: Patch-PnP's conv width (128
+    published). num_regions: the surface regions of the head's region classification and of Patch-PnP's
+    attention (64 published; the training labels use as many farthest-point regions).
     head_init: :data:`HeadInit`.
     backbone_kwargs: extra arguments of ``timm.create_model``, e.g. ``{ls_init_value: 1.0}``: ConvNeXt's
     layer scales start at 1e-6, which keeps a from-scratch network's blocks nearly off for the first
@@ -54,10 +59,16 @@ class NetworkConfig:
             )
         if not isinstance(self.backbone, str) or not self.backbone:
             raise InputError(f"expected a timm model name, got {self.backbone!r}", field="backbone")
-        for name in ("input_res", "output_res", "head_channels", "pnp_channels", "num_regions"):
+        for name, hi in (
+            ("input_res", MAX_INPUT_RES),
+            ("output_res", MAX_INPUT_RES),
+            ("head_channels", MAX_CHANNELS),
+            ("pnp_channels", MAX_CHANNELS),
+            ("num_regions", MAX_REGIONS),
+        ):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise InputError(f"expected a positive integer, got {v!r}", field=name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= hi:
+                raise InputError(f"expected a positive integer <= {hi}, got {v!r}", field=name)
         if self.input_res % 32:
             raise InputError(
                 f"expected a multiple of 32 (the backbone's stride), got {self.input_res}", field="input_res"

@@ -86,7 +86,9 @@ class EProGDR(nn.Module):
         )
         c_feat = self.backbone.feature_info.channels()[-1]
         num_classes = len(bbox_min)
-        self.head = GeometryHead(c_feat, config.head_channels, num_classes, config.head_init)
+        self.head = GeometryHead(
+            c_feat, config.head_channels, num_classes, config.head_init, num_regions=config.num_regions
+        )
         self.patch_pnp = PatchPnP(config.output_res, config.num_regions, config.pnp_channels)
         self.register_buffer("bbox_min", torch.as_tensor(np.asarray(bbox_min), dtype=torch.float32))
         self.register_buffer("bbox_size", torch.as_tensor(np.asarray(bbox_size), dtype=torch.float32))

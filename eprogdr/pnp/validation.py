@@ -3,7 +3,9 @@
 Policy (documented in docs/pnp.md):
 - Problems with the *call* raise ``InputError`` naming the argument (and the first bad RoI): wrong
   shapes, dtypes or devices, fewer than 4 points (N < 4), NaN/inf anywhere, negative weights, and a
-  singular or non-pinhole K. There is nothing sensible to return for these.
+  singular or non-pinhole K (``eprogdr.geometry.pinhole_violations``, the structural part of the one
+  intrinsics rule that the loaders and the estimator apply in full). There is nothing sensible to
+  return for these.
 - Problems with the *data of one RoI* are flagged: ``valid[b] = False`` with a reason string, and the
   other RoIs are solved normally, so one degenerate detection does not fail a batch. These are: all
   weights zero, fewer than 4 points with positive weight, collinear or coincident 3D points, image
@@ -17,6 +19,7 @@ from __future__ import annotations
 import torch
 
 from eprogdr.errors import InputError
+from eprogdr.geometry import pinhole_violations
 from eprogdr.pnp.camera import transform_points
 
 MIN_POINTS = 4
@@ -39,8 +42,9 @@ def check_inputs(x3d: torch.Tensor, x2d: torch.Tensor, w2d: torch.Tensor, K: tor
     B, N = x3d.shape[:2]
     for name, t, shape in (("x2d", x2d, (B, N, 2)), ("w2d", w2d, (B, N, 2)), ("K", K, (B, 3, 3))):
         if tuple(t.shape) != shape:
-            raise InputError(f"expected shape {shape} to match x3d {tuple(x3d.shape)}, got {tuple(t.shape)}",
-                             field=name)
+            raise InputError(
+                f"expected shape {shape} to match x3d {tuple(x3d.shape)}, got {tuple(t.shape)}", field=name
+            )
         if t.device != x3d.device:
             raise InputError(f"expected device {x3d.device} (that of x3d), got {t.device}", field=name)
     if B == 0:
@@ -58,20 +62,22 @@ def check_inputs(x3d: torch.Tensor, x2d: torch.Tensor, w2d: torch.Tensor, K: tor
 
 
 def _check_intrinsics(K: torch.Tensor) -> None:
-    Kd = K.detach().double()
-    bottom = torch.tensor([0.0, 0.0, 1.0], dtype=Kd.dtype, device=Kd.device)
-    not_pinhole = ~torch.isclose(Kd[:, 2], bottom.expand_as(Kd[:, 2]), atol=1e-9).all(dim=-1)
-    if bool(not_pinhole.any()):
-        b = int(not_pinhole.nonzero()[0, 0])
-        raise InputError(f"bottom row must be [0, 0, 1] (pinhole), got {Kd[b, 2].tolist()} in RoI {b}",
-                         field="K")
-    # Singular or mirrored K: focal lengths must be positive and K[1, 0] zero.
-    singular = (Kd[:, 0, 0] <= 0) | (Kd[:, 1, 1] <= 0) | (Kd[:, 1, 0] != 0)
-    if bool(singular.any()):
-        b = int(singular.nonzero()[0, 0])
+    # The structural rule of every K (eprogdr.geometry.pinhole_violations); no plausibility bounds here:
+    # an extreme focal length fails only its RoI (flagged after solving), the loaders refuse it up front.
+    Kd = K.detach().double().cpu().numpy()
+    not_pinhole, singular = pinhole_violations(Kd)
+    if not_pinhole.any():
+        b = int(not_pinhole.nonzero()[0][0])
+        raise InputError(
+            f"bottom row must be [0, 0, 1] (pinhole), got {Kd[b, 2].tolist()} in RoI {b}", field="K"
+        )
+    if singular.any():
+        b = int(singular.nonzero()[0][0])
         raise InputError(
             f"singular or invalid intrinsics in RoI {b}: expected f_x > 0, f_y > 0, K[1,0] = 0, got "
-            f"{Kd[b].tolist()}", field="K")
+            f"{Kd[b].tolist()}",
+            field="K",
+        )
 
 
 def degenerate_reasons(x3d: torch.Tensor, x2d: torch.Tensor, w2d: torch.Tensor) -> list[str]:
@@ -147,16 +153,19 @@ def check_bounds(bounds, x3d: torch.Tensor) -> None:
         if tuple(t.shape) != (B, 2):
             raise InputError(f"{name}: expected shape {(B, 2)}, got {tuple(t.shape)}", field="bounds")
         if t.device != x3d.device:
-            raise InputError(f"{name}: expected device {x3d.device} (that of x3d), got {t.device}",
-                             field="bounds")
+            raise InputError(
+                f"{name}: expected device {x3d.device} (that of x3d), got {t.device}", field="bounds"
+            )
         bad = ~torch.isfinite(t).all(dim=1)
         if bool(bad.any()):
-            raise InputError(f"{name}: contains NaN or inf (first in RoI {int(bad.nonzero()[0, 0])})",
-                             field="bounds")
+            raise InputError(
+                f"{name}: contains NaN or inf (first in RoI {int(bad.nonzero()[0, 0])})", field="bounds"
+            )
     inverted = ~(bounds[0] < bounds[1]).all(dim=1)
     if bool(inverted.any()):
-        raise InputError(f"expected lb < ub on both axes (not in RoI {int(inverted.nonzero()[0, 0])})",
-                         field="bounds")
+        raise InputError(
+            f"expected lb < ub on both axes (not in RoI {int(inverted.nonzero()[0, 0])})", field="bounds"
+        )
 
 
 def check_pose_vector(y: torch.Tensor, B: int, field: str) -> None:

@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import rotation_error
+from eprogdr.geometry import check_pose
 from eprogdr.render.effects import ImageEffects, apply_effects
 from eprogdr.render.shading import Shading
 from eprogdr.render.surface import DEFAULT_SURFACE_CACHE, SurfaceCache, SurfaceData, dot3
@@ -121,17 +121,6 @@ def _check_camera(K: np.ndarray, width: int, height: int) -> np.ndarray:
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
             raise InputError(f"expected a positive integer, got {value!r}", field=name)
     return K
-
-
-def _check_pose(T: np.ndarray, field: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise InputError(f"expected a finite (4, 4) pose, got shape {T.shape}", field=field)
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]) or rotation_error(T[:3, :3]) > 1e-5:
-        raise InputError(
-            "expected a rigid transform (orthonormal R with det +1, last row 0 0 0 1)", field=field
-        )
-    return T
 
 
 def _pixel_box(surf: SurfaceData, T: np.ndarray, K: np.ndarray, width: int, height: int):
@@ -268,7 +257,7 @@ def render_depth(
     Bit-identical to ``render_scene([RenderInstance(mesh, T_cam_obj, 0)], K, width, height).depth``.
     """
     K = _check_camera(K, width, height)
-    T = _check_pose(T_cam_obj, "T_cam_obj")
+    T = check_pose(T_cam_obj, field="T_cam_obj")
     surf = (cache if cache is not None else DEFAULT_SURFACE_CACHE).get(mesh)
     depth = np.zeros((height, width), dtype=np.float32)
     hits = _cast(surf, T, K, np.linalg.inv(K), width, height, None)
@@ -332,7 +321,7 @@ def render_scene(
     for i, inst in enumerate(instances):
         if not isinstance(inst, RenderInstance):
             raise InputError(f"expected a RenderInstance, got {type(inst).__name__}", field=f"instances[{i}]")
-        poses.append(_check_pose(inst.T_cam_obj, f"instances[{i}].T_cam_obj"))
+        poses.append(check_pose(inst.T_cam_obj, field=f"instances[{i}].T_cam_obj"))
         surfs.append(cache.get(inst.mesh))
 
     grid = _RAY_GRIDS.get(K_inv, width, height)

@@ -36,10 +36,10 @@ from scipy.special import logsumexp
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ImageRecord, ObjectModel
 from eprogdr.bop.symmetry import symmetry_transforms
+from eprogdr.config_io import build_config, read_mapping
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.geometry import adjoint, bbox_corners, hat, invert_pose, make_pose, se3_exp, se3_log, so3_exp
-from eprogdr.text_files import load_mapping
 
 _LOG_2 = math.log(2.0)
 
@@ -140,18 +140,15 @@ class SimulatorConfig:
             raise InputError(
                 f"unknown simulator options {unknown}; expected some of {sorted(names)}", path=path
             )
-        try:
-            return dataclasses.replace(base, **data)
-        except InputError as exc:
-            raise InputError(exc.detail, path=path, field=exc.field) from None
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"invalid simulator option ({exc})", path=path) from None
+        # the one config loader (eprogdr.config_io): types checked per field, errors naming it
+        return build_config(SimulatorConfig, data, path, base=base)
 
     @staticmethod
     def from_file(path: str | Path) -> SimulatorConfig:
-        """Load a YAML or JSON file (a mapping of field names, optionally with ``preset``)."""
+        """Load a YAML or JSON file (a mapping of field names, optionally with ``preset``, and with
+        ``base:`` another such file to start from)."""
         path = Path(path)
-        return SimulatorConfig.from_mapping(load_mapping(path, "simulator config file"), path=path)
+        return SimulatorConfig.from_mapping(read_mapping(path, "simulator config file"), path=path)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
@@ -518,7 +515,9 @@ class Simulator:
             second = (
                 "major"
                 if u < self.config.wrong_mode_highest_prob
-                else "minor" if u < self.config.wrong_mode_prob else "none"
+                else "minor"
+                if u < self.config.wrong_mode_prob
+                else "none"
             )
             dist = _distribution(
                 rng, info, best.T_cam_obj, K, size, self.config, det.score, second, self.config.perturb_mode

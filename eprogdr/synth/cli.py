@@ -66,8 +66,9 @@ def build_config(
 def _mesh_settings(
     cfg: SynthConfig, mesh_units: str | None, symmetries: Path | None, config: Path | None, console: Console
 ) -> SynthConfig:
-    """--mesh-units and --symmetries applied to a mesh file; without units, a stated guess."""
-    from eprogdr.bop.models import guess_mesh_units, user_mesh_symmetries
+    """--mesh-units and --symmetries applied to a mesh file; without units, a stated guess; without
+    symmetries, the ones its shape has (a note: they are used only when declared)."""
+    from eprogdr.bop.models import read_model_source
     from eprogdr.text_files import load_mapping
 
     mesh = cfg.models_path if cfg.models_path is not None and not Path(cfg.models_path).is_dir() else None
@@ -83,15 +84,17 @@ def _mesh_settings(
     if mesh_units is not None and mesh_units not in ("mm", "m"):
         raise InputError(f"expected mm or m, got {mesh_units!r}", field="--mesh-units")
     in_file = config is not None and "mesh_units" in load_mapping(config, "synth config file")
-    if mesh_units is None and not in_file:
-        mesh_units, why = guess_mesh_units(mesh)
-        console.print(f"mesh units: {why}", markup=False, highlight=False)
-    changes: dict = {} if mesh_units is None else {"mesh_units": mesh_units}
+    if mesh_units is None and in_file:
+        mesh_units = cfg.mesh_units
+    # The same reading as sceneopt run --models: units guessed and said, symmetries checked.
+    source = read_model_source(
+        mesh, mesh_units=mesh_units, symmetries=symmetries if symmetries is not None else cfg.symmetries_path
+    )
+    for note in source.notes:
+        console.print(note, markup=False, highlight=False, soft_wrap=True)
+    changes: dict = {"mesh_units": source.units}
     if symmetries is not None:
         changes["symmetries_path"] = symmetries
-    _, _, used = user_mesh_symmetries(mesh, 1, symmetries if symmetries is not None else cfg.symmetries_path)
-    if used is not None:
-        console.print(f"symmetries: from {used}", markup=False, highlight=False)
     return cfg.replace(**changes)
 
 
@@ -135,6 +138,7 @@ def synth_command(
         False,
         "--overwrite",
         help="Replace the dataset's models/camera when they differ, and scenes of another configuration.",
+        metavar="",
     ),
 ) -> None:
     """Render a synthetic BOP dataset: objects on a table, clutter, occlusion, random light, backgrounds."""
@@ -169,8 +173,9 @@ def synth_command(
         )
         raise typer.Exit(code=2) from None
     rate = stats.images_written / stats.seconds if stats.seconds > 0 else 0.0
+    kept = f", kept {stats.scenes_skipped} complete one(s)" if stats.scenes_skipped else ""
     console.print(
-        f"wrote {stats.scenes_written} scene(s), kept {stats.scenes_skipped} complete one(s) "
+        f"wrote {stats.scenes_written} scene(s){kept} "
         f"({stats.images_written} images, {rate:.2f} images/s) -> {out}",
         highlight=False,
     )

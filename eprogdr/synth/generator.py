@@ -11,10 +11,15 @@ Resuming: each scene is written into ``<split>/.{scene_id:06d}.partial`` and ren
 only when complete, with a hidden marker holding the configuration fingerprint. A re-run skips
 complete scenes of the same fingerprint, deletes half-written ``.partial`` folders, and refuses
 (InputError) a scene folder made with another configuration or not by this generator.
+
+One writer at a time: a run holds the dataset folder (``eprogdr.locks.FolderLock``,
+``<out>/.eprogdr.lock``) from reading what is on disk to its last file, so a second run into the
+same dataset (the same split or another) is refused at once with a message naming the holder.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -32,6 +37,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop import writer
 from eprogdr.bop.dataset import read_test_targets
+from eprogdr.bop.fields import bop_id
 from eprogdr.bop.json_io import read_json, write_bop_json
 from eprogdr.bop.models import (
     MODELS_INFO,
@@ -44,6 +50,7 @@ from eprogdr.bop.models import (
 from eprogdr.bop.records import GTInstance, ObjectModel, TestTarget
 from eprogdr.bop.scene_files import read_scene_gt
 from eprogdr.errors import InputError
+from eprogdr.locks import FolderLock
 from eprogdr.processes import die_with_parent
 from eprogdr.synth.cameras import intrinsics
 from eprogdr.synth.config import SynthConfig
@@ -315,7 +322,7 @@ def _scene_dirs(split_dir: Path) -> list[int]:
     if not split_dir.is_dir():
         return []
     with os.scandir(split_dir) as it:
-        return sorted(int(e.name) for e in it if e.is_dir() and e.name.isdigit())
+        return sorted(int(e.name) for e in it if e.is_dir() and bop_id(e.name) is not None)
 
 
 def _write_test_targets(out: Path, split_dir: Path) -> None:
@@ -394,9 +401,19 @@ def _check_size(out: Path, config: SynthConfig, n_new: int) -> None:
 
 
 def generate_dataset_stats(
-    out: Path, config: SynthConfig, *, show_progress: bool = True, overwrite: bool = False
+    out: Path,
+    config: SynthConfig,
+    *,
+    show_progress: bool = True,
+    overwrite: bool = False,
+    command: str | None = None,
 ) -> GenerationStats:
-    """:func:`generate_dataset`, returning what was done and how long it took."""
+    """:func:`generate_dataset`, returning what was done and how long it took.
+
+    The dataset folder is held (``eprogdr.locks.FolderLock``) for the whole run: a second writer of
+    the same dataset, in another process, is refused at once with an InputError naming this one
+    (``command`` is what it is called there; default: this process's command line).
+    """
     t_start = time.perf_counter()
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -406,6 +423,32 @@ def generate_dataset_stats(
     # (not set(range(n_scenes)): a hostile --scenes 100000000 would build a set of 10^8 ints first)
     _check_size(out, config, config.n_scenes - sum(0 <= s < config.n_scenes for s in on_disk))
     models = load_object_set(config)
+    # One writer at a time: the dataset folder is held from the plan (what is on disk) to the last
+    # file, so two runs (the same split, or two splits updating dataset_info.md) never interleave.
+    lock = FolderLock(out, command=command, field=None).acquire()
+    done = False
+    try:
+        stats = _generate_locked(out, config, models, t_start, show_progress, overwrite)
+        done = True
+        return stats
+    finally:
+        lock.release()
+        if lock.created and not done:
+            with contextlib.suppress(OSError):
+                out.rmdir()  # refused before anything was written: leave no empty folder behind
+
+
+def _generate_locked(
+    out: Path,
+    config: SynthConfig,
+    models: list[ObjectModel],
+    t_start: float,
+    show_progress: bool,
+    overwrite: bool,
+) -> GenerationStats:
+    """:func:`generate_dataset_stats` once the dataset folder is held."""
+    split_dir = out / config.split
+    on_disk = set(_scene_dirs(split_dir))
     fingerprint = config.fingerprint(models_digest(models))
     plan = _plan_dataset_files(out, config, models, fingerprint, overwrite)
 

@@ -4,16 +4,8 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
-from pathlib import Path
 
-from eprogdr.bop.models import (
-    MODELS_INFO,
-    models_info_entry,
-    ply_bytes,
-    read_models,
-    read_user_mesh,
-    user_mesh_symmetries,
-)
+from eprogdr.bop.models import models_info_entry, ply_bytes, read_model_source
 from eprogdr.bop.records import ObjectModel
 from eprogdr.errors import InputError
 from eprogdr.synth.config import SynthConfig
@@ -33,15 +25,15 @@ def load_object_set(config: SynthConfig) -> list[ObjectModel]:
     (``object_ids``, or all of them).
     """
     if config.models_path is not None:
-        path = Path(config.models_path)
-        if path.is_dir():
-            if not (path / MODELS_INFO).is_file():
-                raise InputError(f"a models folder needs {MODELS_INFO}", path=path, field="models")
-            return [m for _, m in sorted(read_models(path).items())]
-        if not path.exists():
-            raise InputError("no such models folder or mesh file", path=path, field="models")
-        disc, cont, _ = user_mesh_symmetries(path, 1, config.symmetries_path)
-        return [read_user_mesh(path, 1, config.mesh_units, disc, cont)]
+        # The same reading as every command's --models (sceneopt run's too).
+        source = read_model_source(
+            config.models_path,
+            mesh_units=config.mesh_units,
+            symmetries=config.symmetries_path,
+            suggest=False,
+            field="models",
+        )
+        return [m for _, m in sorted(source.models.items())]
     models = demo_objects()
     if config.object_ids is None:
         return models

@@ -40,7 +40,8 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> t
 
 
 def region_loss(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of the 65 region logits (B, 65, R, R) on the masked pixels, labels (B, R, R)."""
+    """Cross-entropy of the 1 + num_regions region logits (B, 1 + num_regions, R, R) on the masked pixels,
+    labels (B, R, R)."""
     ce = F.cross_entropy(logits, labels, reduction="none")
     return (ce * mask).sum() / mask.sum().clamp_min(1.0)
 

@@ -6,15 +6,27 @@ log and validation step), ``tb/`` (TensorBoard), ``last.pt`` (resumable), ``best
 metric and validations without improvement, train seconds, images per second and the data-wait fraction —
 feeds the batch stream from the run's step, and writes the logs and checkpoints; each trainer keeps its
 own model, losses and validation.
+
+The run folder follows the rules of every writer (``eprogdr.output_paths.check_output``: never inside a
+dataset's ground truth, never a file, never holding an input). A resumed run sweeps the temporary files a
+killed save left and keeps ``metrics.jsonl`` (and TensorBoard) up to its checkpoint's step, so no step is
+logged twice. SIGTERM stops a run as SIGINT does (:func:`TrainingRun.interrupts`): a save in progress
+removes its temporary file, and the caller gets a :class:`TrainingInterrupted` saying where the run
+stopped; a run stopped or failed before its first checkpoint removes what it wrote, so the same command
+starts it again.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import random
+import shutil
+import signal
+import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +35,10 @@ import yaml
 from torch.utils.data import DataLoader, Dataset
 
 from eprogdr.atomic_io import atomic_write_text
+from eprogdr.checkpoints.io import load_checkpoint, save_checkpoint
+from eprogdr.config_io import changed_fields
 from eprogdr.errors import InputError
-from eprogdr.train.checkpoint import load_checkpoint, save_checkpoint
+from eprogdr.output_paths import check_output
 from eprogdr.train.distributed import DistInfo, barrier
 from eprogdr.train.sampler import GlobalBatchSampler
 
@@ -32,18 +46,127 @@ OnLog = Callable[[int, int, dict[str, float]], None]
 """``on_log(step, max_steps, values)``: called on rank 0 at every log and validation step."""
 
 
-def open_run_dir(run_dir: Path, resume: bool) -> dict[str, Any] | None:
-    """``last.pt`` of the run to resume (None for a new run); InputError for a folder that does not fit."""
+BEFORE_CHECKPOINT = ("config.yaml", "metrics.jsonl", "tb")
+"""What a run writes before its first checkpoint."""
+RUN_FILES = (*BEFORE_CHECKPOINT, "last.pt", "best.pt", "summary.json")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a training run: ``signum``, the run folder, the step it reached and the
+    step of its ``last.pt`` (None: no checkpoint yet, nothing kept). ``message`` says how to go on."""
+
+    def __init__(self, signum: int, run_dir: Path, step: int, saved_step: int | None):
+        self.signum, self.run_dir, self.step, self.saved_step = signum, run_dir, step, saved_step
+        name = signal.Signals(signum).name
+        if saved_step is None:
+            self.message = (
+                f"{name}: training stopped at step {step}, before its first checkpoint; nothing was kept "
+                f"in {run_dir}: run the same command again to start over"
+            )
+        else:
+            self.message = (
+                f"{name}: training stopped at step {step}; {run_dir / 'last.pt'} holds step {saved_step}: "
+                "run the same command with --resume to continue from there"
+            )
+        super().__init__(self.message)
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM while a run holds :meth:`TrainingRun.interrupts`."""
+
+    signum = signal.SIGTERM
+
+
+def is_temporary(path: Path) -> bool:
+    """A temporary file of ``eprogdr.atomic_io`` for one of the run's files (``.last.pt.XXXX.tmp.pt``)."""
+    return any(path.name.startswith(f".{f}.") and ".tmp" in path.name for f in (*RUN_FILES, "metrics.jsonl"))
+
+
+def sweep_temporaries(run_dir: Path) -> list[Path]:
+    """Remove the temporary files that an interrupted save left in ``run_dir``; the ones removed."""
+    gone = []
+    for p in sorted(run_dir.iterdir()) if run_dir.is_dir() else []:
+        if p.is_file() and is_temporary(p):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+            gone.append(p)
+    return gone
+
+
+def _never_checkpointed(run_dir: Path) -> bool:
+    """``run_dir`` holds only what a run writes before its first checkpoint (and temporary files)."""
+    entries = list(run_dir.iterdir())
+    return bool(entries) and all(p.name in BEFORE_CHECKPOINT or is_temporary(p) for p in entries)
+
+
+def _clear(run_dir: Path, names: tuple[str, ...] = BEFORE_CHECKPOINT) -> None:
+    for name in names:
+        p = run_dir / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        elif p.exists() or p.is_symlink():
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+    sweep_temporaries(run_dir)
+
+
+def open_run_dir(
+    run_dir: Path,
+    resume: bool,
+    *,
+    dataset: str | Path | None = None,
+    inputs: Mapping[str, str | Path | None] | None = None,
+) -> dict[str, Any] | None:
+    """``last.pt`` of the run to resume (None for a new run); InputError for a folder that does not fit:
+    the ``--out`` rules of every writer (``check_output``: not in ``dataset``'s ground truth, not a file,
+    not an input), a folder of another run without ``--resume``, ``--resume`` without ``last.pt``.
+    A folder that holds only what a run writes before its first checkpoint (a run stopped before it)
+    starts over; a resumed one loses the temporary files of a killed save."""
+    check_output(run_dir, inputs=inputs, dataset=dataset, kind="folder", existing_folder_ok=True, arg="--out")
     if resume:
         if not (run_dir / "last.pt").is_file():
             raise InputError("--resume: no last.pt checkpoint in this run folder", path=run_dir)
+        sweep_temporaries(run_dir)
         return load_checkpoint(run_dir / "last.pt")
     if run_dir.exists() and any(run_dir.iterdir()):
+        if _never_checkpointed(run_dir):
+            _clear(run_dir)
+            return None
         raise InputError(
             "run folder exists and is not empty: pass --resume to continue it, or choose a new folder",
             path=run_dir,
+            field="--out",
         )
     return None
+
+
+def check_init_network(init_config: Any, network: Any, init: str | Path, section: str = "network") -> None:
+    """Refuse an ``--init`` checkpoint whose network config (a mapping) differs from the run's
+    ``network`` (a dataclass) in a field that shapes the weights; InputError naming the fields."""
+    from eprogdr.config_io import config_to_dict
+
+    theirs = init_config.get(section) if isinstance(init_config, Mapping) else None
+    if not isinstance(theirs, Mapping):
+        raise InputError(f"the checkpoint's config has no {section} section", path=init, field="--init")
+    ours = config_to_dict(network)
+    # the starting weights do not shape the network (the checkpoint's replace them)
+    differ = [k for k in changed_fields({**ours, **theirs}, ours) if k.split(".")[0] != "pretrained"]
+    if differ:
+        shown = ", ".join(
+            f"{section}.{k} (checkpoint {_get(theirs, k)!r}, config {_get(ours, k)!r})" for k in differ[:6]
+        )
+        raise InputError(
+            f"the checkpoint's network differs from the config's in {shown}: give --config the network the "
+            "checkpoint was trained with (its run folder's config.yaml), or start without --init",
+            path=init,
+            field="--init",
+        )
+
+
+def _get(mapping: Mapping[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        mapping = mapping.get(part) if isinstance(mapping, Mapping) else None
+    return mapping
 
 
 def to_device(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
@@ -65,14 +188,35 @@ def _tuples(x):
     return tuple(_tuples(v) for v in x) if isinstance(x, list | tuple) else x
 
 
-class RunLogs:
-    """Rank-0 metrics: JSON lines and TensorBoard (created lazily so other ranks write nothing)."""
+def truncate_metrics(path: Path, step: int) -> None:
+    """Keep the lines of ``metrics.jsonl`` up to ``step`` (a resumed run logs the later ones again); a
+    torn last line (a killed write) goes too."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
+            keep.append(line)
+    atomic_write_text(path, "".join(f"{x}\n" for x in keep))
 
-    def __init__(self, run_dir: Path):
+
+class RunLogs:
+    """Rank-0 metrics: JSON lines and TensorBoard (created lazily so other ranks write nothing).
+    ``resumed_step``: a resumed run's checkpoint step; later lines and events of the stopped invocation
+    are dropped."""
+
+    def __init__(self, run_dir: Path, resumed_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
+        if resumed_step is not None:
+            truncate_metrics(run_dir / "metrics.jsonl", resumed_step)
         self.jsonl = open(run_dir / "metrics.jsonl", "a", encoding="utf-8")  # noqa: SIM115
-        self.tb = SummaryWriter(str(run_dir / "tb"))
+        purge = None if resumed_step is None else resumed_step + 1
+        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
 
     def write(self, step: int, values: dict[str, float]) -> None:
         clean = {k: (v if math.isfinite(v) else None) for k, v in values.items()}
@@ -144,10 +288,19 @@ class TrainingRun:
     ):
         self.run_dir, self.info, self.max_steps, self.on_log = run_dir, info, max_steps, on_log
         self.step, self.best, self.bad_validations, self.seconds_before = 0, -1.0, 0, 0.0
+        self.resumed = ckpt is not None
         if ckpt is not None:
-            self.step, self.best = int(ckpt["step"]), float(ckpt["best"])
-            self.bad_validations = int(ckpt["bad_validations"])
-            self.seconds_before = float(ckpt["train_seconds"])
+            try:
+                self.step, self.best = int(ckpt["step"]), float(ckpt["best"])
+                self.bad_validations = int(ckpt["bad_validations"])
+                self.seconds_before = float(ckpt["train_seconds"])
+            except (KeyError, TypeError, ValueError, OverflowError) as e:
+                raise InputError(
+                    f"--resume: last.pt lacks the run's counters ({type(e).__name__}: {e})",
+                    path=run_dir / "last.pt",
+                ) from None
+        self.saved_step: int | None = self.step if ckpt is not None else None
+        self.created_dir = False
         self.logs: RunLogs | None = None
         self.compute_time, self.wait_time, self.n_images = 0.0, 0.0, 0
         self.t_start = self._t_wait = self._t0 = 0.0
@@ -156,12 +309,54 @@ class TrainingRun:
         """Rank 0: create the run folder, write the resolved ``config.yaml`` and open the logs."""
         if not self.info.is_main:
             return
+        self.created_dir = not self.run_dir.exists()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(
             self.run_dir / "config.yaml",
             yaml.safe_dump({**config, "resolved_for": resolved_for}, sort_keys=False),
         )
-        self.logs = RunLogs(self.run_dir)
+        self.logs = RunLogs(self.run_dir, self.step if self.resumed else None)
+
+    @contextlib.contextmanager
+    def interrupts(self) -> Iterator[None]:
+        """The loop's body: SIGTERM raises in the main thread as SIGINT does, so that a checkpoint save in
+        progress removes its temporary file; either becomes a :class:`TrainingInterrupted` saying where
+        the run stopped. A new run stopped or failed before its first checkpoint removes what it wrote."""
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.getsignal(signal.SIGTERM) if main_thread else None
+
+        def on_sigterm(signum, frame):
+            raise Terminated()
+
+        if main_thread:
+            signal.signal(signal.SIGTERM, on_sigterm)
+        try:
+            yield
+        except KeyboardInterrupt as e:
+            self._forget_if_unsaved()
+            signum = int(getattr(e, "signum", signal.SIGINT))
+            raise TrainingInterrupted(signum, self.run_dir, self.step, self.saved_step) from None
+        except BaseException:
+            self._forget_if_unsaved()
+            raise
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGTERM, previous)
+
+    def _forget_if_unsaved(self) -> None:
+        if self.logs is not None and self.saved_step is None:
+            with contextlib.suppress(OSError):
+                self.logs.close()
+            self.logs = None
+            _clear(self.run_dir)
+            if self.created_dir:
+                with contextlib.suppress(OSError):
+                    self.run_dir.rmdir()
+
+    def _save(self, name: str, state: dict[str, Any]) -> None:
+        save_checkpoint(self.run_dir / name, state)
+        if name == "last.pt":
+            self.saved_step = int(state.get("step", self.step))
 
     # ----------------------------------------------------------------------------------- batches, timing
 
@@ -267,13 +462,13 @@ class TrainingRun:
         state = payload()  # on every rank: it gathers the RNG states
         if self.info.is_main:
             if improved:
-                save_checkpoint(self.run_dir / "best.pt", state)
-            save_checkpoint(self.run_dir / "last.pt", state)
+                self._save("best.pt", state)
+            self._save("last.pt", state)
 
     def checkpoint(self, state: dict[str, Any]) -> None:
         """Rank 0: ``last.pt``."""
         if self.info.is_main:
-            save_checkpoint(self.run_dir / "last.pt", state)
+            self._save("last.pt", state)
 
     def state(self, gen: torch.Generator) -> dict[str, Any]:
         """The checkpoint fields of the loop's counters, with every rank's RNG state (a collective)."""
@@ -301,9 +496,9 @@ class TrainingRun:
         (``first``, then the step, how it stopped, the best metric as ``best_name`` and the timing); then
         every rank waits for it."""
         if self.info.is_main:
-            save_checkpoint(self.run_dir / "last.pt", state)
+            self._save("last.pt", state)
             if not (self.run_dir / "best.pt").exists():
-                save_checkpoint(self.run_dir / "best.pt", state)
+                self._save("best.pt", state)
             summary = {
                 **first,
                 "step": self.step,

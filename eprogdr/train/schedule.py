@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from eprogdr.train.config import OptimConfig
+from eprogdr.config_io import OptimConfig
 
 
 def lr_factor(step: int, max_steps: int, optim: OptimConfig) -> float:

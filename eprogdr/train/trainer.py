@@ -22,7 +22,15 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
 from eprogdr.bop.dataset import BopDataset
-from eprogdr.data.object_geometry import object_geometries
+from eprogdr.checkpoints import DETECTOR, ESTIMATOR
+from eprogdr.checkpoints.contents import obj_ids_of
+from eprogdr.checkpoints.io import check_state_dict, checkpoint_kind, load_checkpoint, load_weights
+from eprogdr.data.object_geometry import (
+    NUM_REGIONS,
+    ObjectGeometry,
+    farthest_point_sampling,
+    object_geometries,
+)
 from eprogdr.data.roi_dataset import RoiDataset
 from eprogdr.errors import InputError
 from eprogdr.metrics.pose_errors import add, adi
@@ -30,12 +38,19 @@ from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.layer import EProPnP, EProPnPOptions
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.pnp.solve import solve_pnp
-from eprogdr.train.checkpoint import load_checkpoint
 from eprogdr.train.config import PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
 from eprogdr.train.distributed import DistInfo, all_reduce_mean, init_distributed, shutdown
 from eprogdr.train.holdout import evenly_spaced, held_out_scenes
 from eprogdr.train.losses import ObjectTensors, total_loss
-from eprogdr.train.run import OnLog, TrainingRun, create_optimizer, open_run_dir, optimizer_step, to_device
+from eprogdr.train.run import (
+    OnLog,
+    TrainingRun,
+    check_init_network,
+    create_optimizer,
+    open_run_dir,
+    optimizer_step,
+    to_device,
+)
 from eprogdr.train.schedule import lr_factor
 
 NET_INPUTS = ("roi_img", "class_index", "coord2d", "x2d", "center", "box_wh", "zoom", "scale", "K")
@@ -67,6 +82,26 @@ def object_tensors(geoms: dict, obj_ids: tuple[int, ...], device: torch.device) 
         symmetries=torch.tensor(syms, dtype=torch.float32, device=device),
         n_sym=torch.tensor([len(geoms[o].symmetries) for o in obj_ids], device=device),
     )
+
+
+def with_regions(geoms: dict[int, ObjectGeometry], models: dict, num_regions: int, seed: int) -> dict:
+    """``geoms`` with ``num_regions`` farthest-point surface regions each (``NetworkConfig.num_regions``):
+    the first ``num_regions`` of the 64 (greedy farthest-point sampling is a prefix of itself), or, for
+    more, a farthest-point sampling of a denser surface sample."""
+    if num_regions == NUM_REGIONS:
+        return geoms
+    import trimesh
+
+    out = {}
+    for o, g in geoms.items():
+        if num_regions < NUM_REGIONS:
+            fps = g.fps_points[:num_regions]
+        else:
+            rng = np.random.default_rng(seed)
+            surface, _ = trimesh.sample.sample_surface(models[o].mesh, 20 * num_regions, seed=rng)
+            fps = farthest_point_sampling(np.asarray(surface, dtype=np.float64), num_regions)
+        out[o] = dataclasses.replace(g, fps_points=fps)
+    return out
 
 
 def crop_bounds(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -161,6 +196,8 @@ def train(
     """Train one phase; ``on_log(step, max_steps, values)`` is called on rank 0 at every log step."""
     if phase not in (1, 2):
         raise InputError(f"expected phase 1 or 2, got {phase!r}", field="phase")
+    if not isinstance(config, TrainConfig):
+        raise InputError(f"expected a TrainConfig, got {type(config).__name__}", field="config")
     run_dir = Path(run_dir)
     info = init_distributed()
     try:
@@ -169,37 +206,70 @@ def train(
         shutdown(info)
 
 
+def _read_init(init: Path, config: TrainConfig) -> dict[str, Any]:
+    """The ``--init`` checkpoint: an estimator checkpoint whose network is the config's."""
+    ck = load_checkpoint(init)
+    if checkpoint_kind(ck, init) == DETECTOR:
+        raise InputError(
+            "--init: a detector checkpoint; the estimator starts from an estimator one", path=init
+        )
+    check_state_dict(ck.get("model"), init)
+    check_init_network(ck.get("config"), config.network, init)
+    obj_ids_of(ck, init)
+    return ck
+
+
 def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: DistInfo) -> TrainResult:
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    ckpt = open_run_dir(run_dir, resume)
+    inputs = {"--dataset": dataset_dir, "--init": None if resume else init}
+    ckpt = open_run_dir(run_dir, resume, dataset=dataset_dir, inputs=inputs)
     if ckpt is not None:
-        config = config_from_mapping(ckpt["config"])
-        if ckpt["phase"] != phase:
+        if checkpoint_kind(ckpt, run_dir / "last.pt") != ESTIMATOR:
+            raise InputError("--resume: last.pt is not an estimator run", path=run_dir / "last.pt")
+        try:
+            config = config_from_mapping(ckpt["config"])
+        except (KeyError, InputError) as e:
             raise InputError(
-                f"--resume: last.pt is a phase-{ckpt['phase']} run, not phase {phase}",
+                f"--resume: the run's config is invalid ({e})", path=run_dir / "last.pt"
+            ) from None
+        if ckpt.get("phase") != phase:
+            raise InputError(
+                f"--resume: last.pt is a phase-{ckpt.get('phase')} run, not phase {phase}",
                 path=run_dir / "last.pt",
             )
     pcfg = config.phase(phase)
+    if pcfg.batch_size % info.world_size:
+        raise InputError(
+            f"the global batch {pcfg.batch_size} does not split over {info.world_size} processes",
+            field=f"phase{phase}.batch_size",
+        )
     init_ckpt = None
     if phase == 2 and ckpt is None:
         if init is None:
             raise InputError("phase 2 starts from a phase-1 checkpoint: pass --init", field="init")
-        init_ckpt = load_checkpoint(init)
+        init_ckpt = _read_init(Path(init), config)
     elif init is not None and ckpt is None:
-        init_ckpt = load_checkpoint(init)
+        init_ckpt = _read_init(Path(init), config)
 
     ds = BopDataset(dataset_dir)
     models = ds.models()
     obj_ids = tuple(config.object_ids) if config.object_ids else tuple(sorted(models))
+    missing = sorted(set(obj_ids) - set(models))
+    if missing:
+        raise InputError(
+            f"objects {missing} have no model in {ds.models_dir} (its objects: {sorted(models)})",
+            field="object_ids",
+        )
     if init_ckpt is not None and tuple(init_ckpt["obj_ids"]) != obj_ids:
         raise InputError(
             f"checkpoint is for objects {list(init_ckpt['obj_ids'])}, the run for {list(obj_ids)}", path=init
         )
     train_scenes, val_scenes = held_out_scenes(ds, config.split, config.val_scenes)
+    if config.threads:
+        torch.set_num_threads(config.threads)
     geoms = object_geometries(
         {o: models[o] for o in obj_ids}, num_model_points=config.num_model_points, seed=config.seed
     )
+    geoms = with_regions(geoms, models, config.network.num_regions, config.seed)
     net = config.network
 
     def rois(scene_ids, train: bool) -> RoiDataset:
@@ -229,7 +299,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         load_pretrained=ckpt is None and init_ckpt is None,  # a checkpoint's weights replace them
     ).to(device)
     if init_ckpt is not None:
-        model.load_state_dict(init_ckpt["model"])
+        load_weights(model, init_ckpt["model"], init, "--init: its weights do not fit this run's network")
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     set_trainable(model, phase)
@@ -268,6 +338,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
 
     def payload(finished: bool = False) -> dict[str, Any]:
         return {
+            "kind": ESTIMATOR,
             "config": config_to_dict(config),
             "phase": phase,
             "obj_ids": list(obj_ids),
@@ -281,44 +352,45 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
         }
 
     val_loader = DataLoader(val_subset, batch_size=max(pcfg.batch_size // info.world_size, 1), num_workers=0)
-    stopped = "max_steps"
-    model.train()
-    for batch in run.batches(train_set, pcfg.batch_size, config.seed, config.num_workers):
-        out = _forward(ddp, batch, config)
-        pnp_out = None
-        if phase == 2:
-            y_gt = matrix_to_yvec(batch["T_cam_obj"])
-            scale_mean = all_reduce_mean(out.head.scale.detach().mean(0, keepdim=True), info)
-            pnp_out = epro(
-                out.x3d,
-                out.x2d,
-                out.w2d,
-                batch["K"],
-                y_gt,
-                scale=scale_mean.expand_as(out.head.scale),
-                bounds=crop_bounds(batch),
-                generator=gen,
-            )
-        loss, terms = total_loss(pcfg.losses, out, batch, objects, pnp_out)
-        grad_norm = optimizer_step(loss, params, optimizer, scheduler, pcfg.optim.grad_clip)
-        run.step_done(batch["roi_img"].shape[0])
-        if run.is_log_step(pcfg.log_every):
-            values = run.train_values(loss, terms, scheduler.get_last_lr()[0], grad_norm)
+    with run.interrupts():
+        stopped = "max_steps"
+        model.train()
+        for batch in run.batches(train_set, pcfg.batch_size, config.seed, config.num_workers):
+            out = _forward(ddp, batch, config)
+            pnp_out = None
             if phase == 2:
-                values["eta"] = float(epro.mc_loss.normalizer)
-            run.log(values)
-        if run.step % pcfg.val_every == 0 or run.step == pcfg.max_steps:
-            metrics = None
-            if info.is_main:
-                metrics = validate(model, val_loader, phase, pcfg, objects, geoms, device, config)
-            run.validated(metrics, "val/add_s_0.1d", "val/best_add_s_0.1d", payload)
-            if pcfg.patience and run.bad_validations >= pcfg.patience:
-                stopped = "early_stop"
-        elif run.step % pcfg.checkpoint_every == 0:
-            run.checkpoint(payload())
-        if stopped == "max_steps" and run.over_time(config.time_limit_min):
-            stopped = "time_limit"
-        if stopped != "max_steps":
-            break
-    run.finish(payload(finished=stopped != "time_limit"), stopped, "best_val_add_s_0.1d", phase=phase)
+                y_gt = matrix_to_yvec(batch["T_cam_obj"])
+                scale_mean = all_reduce_mean(out.head.scale.detach().mean(0, keepdim=True), info)
+                pnp_out = epro(
+                    out.x3d,
+                    out.x2d,
+                    out.w2d,
+                    batch["K"],
+                    y_gt,
+                    scale=scale_mean.expand_as(out.head.scale),
+                    bounds=crop_bounds(batch),
+                    generator=gen,
+                )
+            loss, terms = total_loss(pcfg.losses, out, batch, objects, pnp_out)
+            grad_norm = optimizer_step(loss, params, optimizer, scheduler, pcfg.optim.grad_clip)
+            run.step_done(batch["roi_img"].shape[0])
+            if run.is_log_step(pcfg.log_every):
+                values = run.train_values(loss, terms, scheduler.get_last_lr()[0], grad_norm)
+                if phase == 2:
+                    values["eta"] = float(epro.mc_loss.normalizer)
+                run.log(values)
+            if run.step % pcfg.val_every == 0 or run.step == pcfg.max_steps:
+                metrics = None
+                if info.is_main:
+                    metrics = validate(model, val_loader, phase, pcfg, objects, geoms, device, config)
+                run.validated(metrics, "val/add_s_0.1d", "val/best_add_s_0.1d", payload)
+                if pcfg.patience and run.bad_validations >= pcfg.patience:
+                    stopped = "early_stop"
+            elif run.step % pcfg.checkpoint_every == 0:
+                run.checkpoint(payload())
+            if stopped == "max_steps" and run.over_time(config.time_limit_min):
+                stopped = "time_limit"
+            if stopped != "max_steps":
+                break
+        run.finish(payload(finished=stopped != "time_limit"), stopped, "best_val_add_s_0.1d", phase=phase)
     return TrainResult(run_dir, run.step, stopped, run.best, run.images_per_s(), run.wait_fraction())

@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose
+from eprogdr.geometry import check_pose, invert_pose
 from sceneopt.graph.estimate_report import (
     DetectionPosteriors,
     DetectionRow,
@@ -34,7 +34,6 @@ from sceneopt.graph.estimate_report import (
 from sceneopt.graph.factors.custom_mixture import mixture_custom_factor
 from sceneopt.graph.factors.mixture_model import (
     DetectionMixture,
-    check_pose,
     detection_mixtures,
     sqrt_information,
 )
@@ -168,10 +167,10 @@ class IncrementalScene:
         values = gtsam.Values()
 
         # Camera: fixed prior, prior with covariance, or free (gauge if nothing is anchored yet).
-        T_init = None if T_world_cam_init is None else check_pose(T_world_cam_init, "T_world_cam_init")
+        T_init = None if T_world_cam_init is None else check_pose(T_world_cam_init, field="T_world_cam_init")
         fixed_pose = None
         if view.T_world_cam_prior is not None:
-            T_prior = check_pose(view.T_world_cam_prior, f"views[{v}].T_world_cam_prior")
+            T_prior = check_pose(view.T_world_cam_prior, field=f"views[{v}].T_world_cam_prior")
             if view.prior_covariance is None:
                 fixed_pose = T_prior
             else:

@@ -14,9 +14,9 @@ import gtsam
 import numpy as np
 
 from eprogdr.errors import InputError
+from eprogdr.geometry import check_pose
 from sceneopt.graph.factors.mixture_model import (
     DetectionMixture,
-    check_pose,
     detection_mixtures,
     sqrt_information,
 )
@@ -75,7 +75,7 @@ def _view_prior(view: View) -> tuple[np.ndarray | None, np.ndarray | None]:
         if view.prior_covariance is not None:
             raise InputError("a prior covariance needs T_world_cam_prior", field=f"{where}.prior_covariance")
         return None, None
-    T = check_pose(view.T_world_cam_prior, f"{where}.T_world_cam_prior")
+    T = check_pose(view.T_world_cam_prior, field=f"{where}.T_world_cam_prior")
     if view.prior_covariance is None:
         return T, None
     R, _ = sqrt_information(view.prior_covariance, f"{where}.prior_covariance")
@@ -102,7 +102,7 @@ def build_layout(problem: SceneProblem) -> GraphLayout:
         where = f"objects[{o}]"
         if len(obj.detections) == 0:
             raise InputError("an object needs at least one supporting detection", field=f"{where}.detections")
-        check_pose(obj.T_world_obj_init, f"{where}.T_world_obj_init")
+        check_pose(obj.T_world_obj_init, field=f"{where}.T_world_obj_init")
         for i in obj.detections:
             if i not in dets:
                 raise InputError(f"refers to unknown detection {i}", field=f"{where}.detections")
@@ -130,7 +130,7 @@ def build_layout(problem: SceneProblem) -> GraphLayout:
         T_prior, R = _view_prior(views[vid])
         init = problem.T_world_cam_init.get(vid)
         if init is not None:
-            init = check_pose(init, f"T_world_cam_init[{vid}]")
+            init = check_pose(init, field=f"T_world_cam_init[{vid}]")
         if T_prior is not None and R is None:
             cam_init[vid], cam_state[vid] = T_prior, "fixed"
         elif T_prior is not None:

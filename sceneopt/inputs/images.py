@@ -26,15 +26,22 @@ import numpy as np
 
 from eprogdr.bop import images as bop_images
 from eprogdr.bop.dataset import BopDataset
-from eprogdr.bop.fields import finite_floats, require_number
+from eprogdr.bop.fields import bop_id, finite_floats, parse_depth_scale, require_range
 from eprogdr.bop.json_io import read_json
 from eprogdr.bop.records import Camera, ImageRecord, ObjectModel, Scene
 from eprogdr.errors import InputError
+from eprogdr.geometry import MAX_TRANSLATION_M, check_intrinsics, check_pose
 
 CAMERAS_JSON = "cameras.json"
 SCENE_CAMERA_JSON = "scene_camera.json"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
-ROTATION_TOL = 1e-4
+SIGMA_ROTATION_DEG = (1e-6, 180.0)
+"""The range of ``T_world_cam_sigma.rotation_deg``: below it the camera is fixed (give no uncertainty
+for that), above it the uncertainty is no information."""
+SIGMA_TRANSLATION_M = (1e-6, MAX_TRANSLATION_M)
+"""The range of ``T_world_cam_sigma.translation_m`` (1 µm to 10 km)."""
+COVARIANCE_EIGENVALUES = (SIGMA_ROTATION_DEG[0] * math.pi / 180.0) ** 2, MAX_TRANSLATION_M**2
+"""The range of the eigenvalues of ``T_world_cam_covariance`` (the squares of the sigma ranges)."""
 _ENTRY_KEYS = {"K", "T_world_cam", "T_world_cam_sigma", "T_world_cam_covariance", "depth", "depth_scale"}
 
 
@@ -140,7 +147,8 @@ def load_image_set(path: str | Path, *, decode: bool = True) -> ImageSet:
     """Read a BOP scene folder or a plain folder with ``cameras.json`` (see the module docstring).
 
     decode: decode every image (and depth) now, so a truncated or corrupt file fails here, before
-    any work. Raises InputError naming the file and field.
+    any work (without it only the image headers are read, for the intrinsics' check). Raises
+    InputError naming the file and field.
     """
     root = Path(path)
     if not root.exists():
@@ -166,9 +174,8 @@ def load_image_set(path: str | Path, *, decode: bool = True) -> ImageSet:
             f"has {n} image(s) but no {CAMERAS_JSON} giving each image's intrinsics (docs/images.md)",
             path=root / CAMERAS_JSON,
         )
-    if decode:
-        for im_id in out.im_ids:
-            _check_decodes(out, out.records[im_id])
+    for im_id in out.im_ids:
+        _check_image(out, out.records[im_id], decode)
     return out
 
 
@@ -176,33 +183,58 @@ def _image_files(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def _check_decodes(images: ImageSet, rec: ImageRecord) -> None:
+def _check_image(images: ImageSet, rec: ImageRecord, decode: bool) -> None:
+    """The image decodes (with ``decode``; else its header is read), its K passes the estimator's rule
+    for its size (``eprogdr.geometry.check_intrinsics``, one rule for both), its depth decodes, has
+    the image's size and is in metres with its ``depth_scale``."""
     assert rec.rgb_path is not None
-    rgb = bop_images.read_rgb(rec.rgb_path)
-    H, W = rgb.shape[:2]
-    K = rec.camera.K
-    # A principal point outside the image: intrinsics of another resolution (or a typo).
-    if not (0.0 < K[0, 2] < W and 0.0 < K[1, 2] < H):
-        raise InputError(
-            f"{images.names[rec.im_id]}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the "
-            f"{W}x{H} image (intrinsics of another image size?)",
-            path=images.camera_file(),
-            field="cam_K" if images.kind == "bop" else "K",
-        )
-    if rec.depth_path is not None and rec.camera.depth_scale is not None:
+    if decode:
+        H, W = bop_images.read_rgb(rec.rgb_path).shape[:2]
+    else:
+        W, H = bop_images.read_image_size(rec.rgb_path)
+    check_intrinsics(
+        rec.camera.K,
+        (W, H),
+        path=images.camera_file(),
+        field="cam_K" if images.kind == "bop" else "K",
+        where=images.names[rec.im_id],
+    )
+    if decode and rec.depth_path is not None and rec.camera.depth_scale is not None:
         depth = bop_images.read_depth(rec.depth_path, rec.camera.depth_scale)
         if depth.shape != (H, W):
             raise InputError(
                 f"depth is {depth.shape[1]}x{depth.shape[0]}, the image {W}x{H}", path=rec.depth_path
             )
+        _check_depth_scale(images, rec, depth)
+
+
+def _check_depth_scale(images: ImageSet, rec: ImageRecord, depth_m: np.ndarray) -> None:
+    """A depth whose median reading is no plausible distance: the depth_scale is for another unit."""
+    problem = bop_images.depth_unit_problem(depth_m)
+    if problem is None:
+        return
+    _, median = problem
+    scale = float(rec.camera.depth_scale)  # type: ignore[arg-type]
+    lo, hi = bop_images.PLAUSIBLE_DEPTH_M
+    fix = scale / 10.0 ** round(math.log10(median))  # the scale that brings the median nearest 1 m
+    raise InputError(
+        f"{images.names[rec.im_id]}: with depth_scale {scale:g} its median depth is {median:.4g} m, where "
+        f"{lo:g} to {hi:g} m is plausible: raw depth x depth_scale must be millimetres (depth_scale "
+        f"{fix:g}?)",
+        path=images.camera_file(),
+        field="depth_scale",
+    )
 
 
 def _load_bop_scene(root: Path) -> ImageSet:
-    if not root.name.isdigit():
+    scene_id = bop_id(root.name)
+    if scene_id is None:
         raise InputError(
-            "a BOP scene folder is named by its scene id (e.g. 000048)", path=root, field="IMAGES"
+            "a BOP scene folder is named by its scene id, of the digits 0-9 (e.g. 000048)",
+            path=root,
+            field="IMAGES",
         )
-    scene_id, split = int(root.name), root.parent.name
+    split = root.parent.name
     ds = BopDataset(root.parent.parent)
     scene = ds.scene(split, scene_id)
     if not scene.images:
@@ -257,41 +289,25 @@ def _replace_depth(rec: ImageRecord, depth: Path | None) -> ImageRecord:
 
 
 def _matrix(value: Any, n: int, *, path: Path, field: str, where: str) -> np.ndarray:
-    """An (n, n) matrix given nested ([[...], ...]) or flat (n·n numbers, row-major)."""
+    """An (n, n) matrix given nested ([[...], ...], n rows of n) or flat (n·n numbers, row-major)."""
     if isinstance(value, list) and len(value) == n and all(isinstance(r, list) for r in value):
+        ragged = [len(r) for r in value]
+        if any(m != n for m in ragged):
+            raise InputError(
+                f"{where}: expected {n} rows of {n} numbers, got rows of {ragged}", path=path, field=field
+            )
         value = [x for r in value for x in r]
     return finite_floats(value, n * n, path=path, field=field, where=where).reshape(n, n)
 
 
 def _intrinsics(value: Any, path: Path, where: str) -> np.ndarray:
     K = _matrix(value, 3, path=path, field="K", where=where)
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0])):
-        raise InputError(
-            f"{where}: expected fx, fy > 0 and last row 0 0 1, got {K.tolist()}", path=path, field="K"
-        )
-    return K
+    return check_intrinsics(K, path=path, field="K", where=where)  # the image size: _check_image
 
 
 def _pose(value: Any, path: Path, where: str) -> np.ndarray:
     T = _matrix(value, 4, path=path, field="T_world_cam", where=where)
-    R = T[:3, :3]
-    if (
-        not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0])
-        or np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOL
-        or np.linalg.det(R) <= 0
-    ):
-        raise InputError(
-            f"{where}: not a rigid transform (rotation block orthonormal with det +1, last row 0 0 0 1)",
-            path=path,
-            field="T_world_cam",
-        )
-    if np.abs(T[:3, 3]).max() > 1e4:
-        raise InputError(
-            f"{where}: translation {T[:3, 3].tolist()} is beyond 10 km: T_world_cam is in metres",
-            path=path,
-            field="T_world_cam",
-        )
-    return T
+    return check_pose(T, path=path, field="T_world_cam", where=where)
 
 
 def _covariance(entry: dict, path: Path, where: str) -> np.ndarray | None:
@@ -312,17 +328,32 @@ def _covariance(entry: dict, path: Path, where: str) -> np.ndarray | None:
                 path=path,
                 field=fld,
             )
-        rot = require_number(s["rotation_deg"], path=path, field=f"{fld}.rotation_deg", where=where)
-        trans = require_number(s["translation_m"], path=path, field=f"{fld}.translation_m", where=where)
-        if rot <= 0 or trans <= 0:
-            raise InputError(f"{where}: expected positive standard deviations", path=path, field=fld)
+        rot = require_range(
+            s["rotation_deg"],
+            *SIGMA_ROTATION_DEG,
+            path=path,
+            field=f"{fld}.rotation_deg",
+            where=where,
+            unit=" degrees (smaller: give no uncertainty, the camera is then fixed)",
+        )
+        trans = require_range(
+            s["translation_m"],
+            *SIGMA_TRANSLATION_M,
+            path=path,
+            field=f"{fld}.translation_m",
+            where=where,
+            unit=" m (smaller: give no uncertainty, the camera is then fixed)",
+        )
         return np.diag([math.radians(rot) ** 2] * 3 + [trans**2] * 3)
     if "T_world_cam_covariance" in entry:
         fld = "T_world_cam_covariance"
         C = _matrix(entry[fld], 6, path=path, field=fld, where=where)
-        if not np.allclose(C, C.T, rtol=1e-6, atol=1e-12) or np.linalg.eigvalsh(0.5 * (C + C.T)).min() <= 0:
+        lo, hi = COVARIANCE_EIGENVALUES
+        ev = np.linalg.eigvalsh(0.5 * (C + C.T)) if np.abs(C).max() <= hi else np.array([np.inf])
+        if not np.allclose(C, C.T, rtol=1e-6, atol=1e-12) or not (lo <= ev.min() and ev.max() <= hi):
             raise InputError(
-                f"{where}: expected a symmetric positive definite 6x6 matrix (ξ = [ω, v])",
+                f"{where}: expected a symmetric positive definite 6x6 matrix (ξ = [ω, v]) with eigenvalues "
+                f"in [{lo:.3g}, {hi:g}] (standard deviations of 1e-6 degrees to 10 km)",
                 path=path,
                 field=fld,
             )
@@ -406,9 +437,7 @@ def _load_plain_folder(root: Path) -> ImageSet:
                     path=path,
                     field="depth_scale",
                 )
-            depth_scale = require_number(entry["depth_scale"], path=path, field="depth_scale", where=where)
-            if depth_scale <= 0:
-                raise InputError(f"{where}: expected a positive number", path=path, field="depth_scale")
+            depth_scale = parse_depth_scale(entry["depth_scale"], path=path, where=where)
         elif "depth_scale" in entry:
             raise InputError(f"{where}: depth_scale without depth", path=path, field="depth_scale")
         records[im_id] = ImageRecord(

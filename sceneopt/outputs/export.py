@@ -24,7 +24,7 @@ import numpy as np
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.bop.results import PoseEstimate
 from eprogdr.errors import InputError
-from eprogdr.geometry import invert_pose, is_rotation
+from eprogdr.geometry import check_pose, invert_pose
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import CameraEstimate, DetectionSupport, ObjectEstimate, SceneEstimate, SolverStep
 
@@ -150,11 +150,10 @@ class _Reader:
 
     def pose(self, value: Any, where: str) -> np.ndarray:
         T = self.matrix(value, (4, 4), where)
-        if not bool(is_rotation(T[:3, :3], atol=1e-6)) or not np.allclose(T[3], [0, 0, 0, 1]):
-            raise self.fail(
-                where, "not a rigid transform (rotation part not orthonormal or last row not 0 0 0 1)"
-            )
-        return T
+        try:
+            return check_pose(T, field=where)
+        except InputError as e:
+            raise self.fail(where, e.detail) from None
 
     def boolean(self, obj: Any, key: str, where: str, default: bool | None) -> bool:
         """``obj[key]`` as a bool; ``default`` when the key is absent (None: required)."""

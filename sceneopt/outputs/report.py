@@ -20,9 +20,11 @@ def print_summary(
     rrd: bool,
     notes: Sequence[str] = (),
     files: Sequence[str] | None = None,
+    verbose: bool = False,
 ) -> None:
     """The summary table of ``sceneopt optimize``, its notes and the files written (``files``: the
-    names in ``out``; default ``optimize``'s)."""
+    names in ``out``; default ``optimize``'s). The objects not fused are one summary line, and with
+    ``verbose`` one line each."""
     table = Table(title="sceneopt: scenes")
     # Short headers: the table must fit an 80-column terminal; the caption spells them out.
     table.caption = (
@@ -81,6 +83,17 @@ def print_summary(
             "keep their own estimates"
         )
     console.print(line, markup=False, highlight=False)
+    if verbose:
+        for s in solved:
+            for u in s.report.unfused:
+                console.print(
+                    f"  scene {s.report.scene_id}: object {u.object_index} (obj {u.obj_id}) not fused: "
+                    f"{u.n_supporting} of its {u.n_views} views support the solved pose",
+                    markup=False,
+                    highlight=False,
+                )
+    elif unfused:
+        console.print("  (--verbose lists them)", markup=False, highlight=False)
     if files is None:
         files = ["scene.json", "results.csv"] + (["scene.rrd"] if rrd else [])
     if files:

@@ -1,5 +1,6 @@
 """The output folder of ``sceneopt optimize``: written as one unit, finished scenes resumed.
 
+- ``sceneopt run`` keeps its detect and estimate stages there as they finish (:meth:`RunFolder.keep_stage`).
 - Each solved scene is saved at once under ``<out>/.sceneopt-run/`` (its estimate as a one-scene
   ``scene.json`` and its timing), with the run's fingerprint (the inputs and options). A run that
   stops (Ctrl-C, a crash, a full disk) and is started again with the same inputs and options
@@ -9,11 +10,15 @@
   new one is written after the last, so a folder whose manifest is missing or lists other files
   is an unfinished run: its outputs are never read as one run's.
 - A folder holding another run's outputs or unfinished scenes is refused unless ``overwrite``.
+- One run at a time: the folder is held (``eprogdr.locks.FolderLock``, ``<out>/.eprogdr.lock``)
+  from the construction of :class:`RunFolder` until :meth:`RunFolder.finish` or
+  :meth:`RunFolder.close` (or the end of its ``with`` block); a second run into the same folder, in
+  another process, is refused at once with a message naming the first (pid, command, since when),
+  even with ``--overwrite``. A run that dies (a crash, SIGKILL) holds nothing.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from collections.abc import Iterable, Mapping
@@ -22,28 +27,12 @@ from typing import Any
 
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.errors import InputError
+from eprogdr.hashing import sha256_file
+from eprogdr.locks import FolderLock
 
 MANIFEST = "sceneopt_run.json"
 STATE_DIR = ".sceneopt-run"
 OUTPUTS = ("scene.json", "results.csv", "scene.rrd")
-
-
-def run_fingerprint(distributions: Path, settings: Mapping[str, Any]) -> str:
-    """Hash of what a run's estimates depend on: the distribution file's bytes and the settings."""
-    h = hashlib.sha256()
-    with open(distributions, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
-    return h.hexdigest()[:16]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _read_json(path: Path) -> Any:
@@ -63,15 +52,34 @@ class RunFolder:
     """``<out>`` of one ``sceneopt optimize`` run (see the module docstring).
 
     ``outputs``: the names of the run's output files (``sceneopt run`` writes more than ``OUTPUTS``).
+    ``command``: what the lock's holder is called in a refused run's message (default: this
+    process's command line). The folder is held until :meth:`finish` or :meth:`close`; use it as
+    ``with RunFolder(...) as run:`` so that an exception releases it too.
     """
 
     def __init__(
-        self, out: Path, fingerprint: str, *, overwrite: bool = False, outputs: Iterable[str] = OUTPUTS
+        self,
+        out: Path,
+        fingerprint: str,
+        *,
+        overwrite: bool = False,
+        outputs: Iterable[str] = OUTPUTS,
+        command: str | None = None,
     ):
         self.out = Path(out)
         self.fingerprint = fingerprint
         self.outputs = tuple(outputs)
         self.state = self.out / STATE_DIR
+        # Held before anything is read: what another run is writing is never judged or replaced.
+        self._lock = FolderLock(self.out, command=command, field="--out").acquire()
+        try:
+            self._claim(overwrite)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _claim(self, overwrite: bool) -> None:
+        fingerprint = self.fingerprint
         manifest = _read_json(self.out / MANIFEST)
         state = _read_json(self.state / "run.json")
         same_done = isinstance(manifest, dict) and manifest.get("fingerprint") == fingerprint
@@ -114,12 +122,46 @@ class RunFolder:
         return estimate, float(meta.get("seconds", 0.0))
 
     def save_scene(self, estimate: Any, seconds: float) -> None:
-        """Keep one solved scene (the meta first: the estimate file marks the scene finished)."""
+        """Keep one solved scene: the estimate, then its meta, which marks the scene finished (every
+        record of the state folder is written data first, marker last)."""
         from sceneopt.outputs.export import save_scene_json
 
         path = self._scene_path(estimate.scene_id)
-        atomic_write_text(path.with_suffix(".meta.json"), json.dumps({"seconds": seconds}) + "\n")
         save_scene_json(path, [estimate])
+        atomic_write_text(path.with_suffix(".meta.json"), json.dumps({"seconds": seconds}) + "\n")
+
+    def keep_stage(self, name: str, seconds: Mapping[int, float], **files: Any) -> None:
+        """Keep a finished stage of ``sceneopt run`` (``detect``: ``detections=``; ``estimate``:
+        ``distributions=`` and ``invalid=``) and its seconds per image: the data files first, then
+        ``<name>.meta.json``, which marks the stage finished."""
+        from eprogdr.bop.detections import write_detections_json
+        from eprogdr.distribution import save_distributions
+
+        for key, value in files.items():
+            if key == "distributions":
+                save_distributions(self.state / "distributions.npz", value)
+            else:
+                write_detections_json(self.state / f"{key}.json", value)
+        atomic_write_text(self.state / f"{name}.meta.json", json.dumps({"seconds": dict(seconds)}) + "\n")
+
+    def read_stage(self, name: str) -> tuple | None:
+        """What :meth:`keep_stage` kept — ``detect``: (detections, seconds); ``estimate``: (distributions,
+        invalid detections, seconds) — or None (not kept, or half written by a crash: run it again)."""
+        from eprogdr.bop.detections import read_detections_json
+        from eprogdr.distribution import load_distributions
+
+        meta = _read_json(self.state / f"{name}.meta.json")
+        try:
+            seconds = {int(k): float(v) for k, v in meta["seconds"].items()}
+            if name == "detect":
+                return read_detections_json(self.state / "detections.json"), seconds
+            return (
+                load_distributions(self.state / "distributions.npz"),
+                read_detections_json(self.state / "invalid.json"),
+                seconds,
+            )
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return None
 
     def begin_outputs(self) -> None:
         """Before the first output is written: the folder stops claiming to hold a finished run."""
@@ -134,7 +176,23 @@ class RunFolder:
                 (self.out / name).unlink(missing_ok=True)
         manifest = {
             "fingerprint": self.fingerprint,
-            "files": {name: _sha256(self.out / name) for name in files},
+            "files": {name: sha256_file(self.out / name) for name in files},
         }
         atomic_write_text(self.out / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
         shutil.rmtree(self.state, ignore_errors=True)
+        self.close()
+
+    @property
+    def locked(self) -> bool:
+        """Whether this run still holds its folder."""
+        return self._lock.held
+
+    def close(self) -> None:
+        """Give the folder back (after :meth:`finish`, or when the run stops); idempotent."""
+        self._lock.release()
+
+    def __enter__(self) -> RunFolder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -28,15 +28,8 @@ optimization can be scrubbed. Files are written atomically.
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
-import threading
-import time
 import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,11 +40,13 @@ import rerun.blueprint as rrb
 from eprogdr.atomic_io import atomic_write_bytes
 from eprogdr.bop.records import ObjectModel, Scene
 from eprogdr.geometry import invert_pose
-from eprogdr.processes import dies_with_parent
 from sceneopt.problem import SceneProblem
 from sceneopt.scene import SceneEstimate
 
 TIMELINE = "solver_step"
+#: The 3D view's starting eye (``_scene_eye``): this far behind the first camera, this far above it.
+EYE_BACK = 1.4
+EYE_LIFT = 0.3
 
 # Tableau-like palette; label colours repeat every 10 objects.
 _PALETTE = np.array(
@@ -245,7 +240,8 @@ def log_scene(
                     rr.Points3D(
                         np.asarray(dist.samples[order, :3, 3], dtype=np.float32),
                         colors=np.tile(color, (len(order), 1)),
-                        radii=(0.001 + 0.004 * w / max(float(w.max()), 1e-12)).astype(np.float32),
+                        # Small: the samples of every detection around an object buried its mesh at 1-5 mm.
+                        radii=(0.0005 + 0.002 * w / max(float(w.max()), 1e-12)).astype(np.float32),
                     ),
                     static=True,
                 )
@@ -359,23 +355,26 @@ def _summary_markdown(estimate: SceneEstimate) -> str:
 
 
 def _scene_eye(estimate: SceneEstimate) -> rrb.EyeControls3D | None:
-    """The 3D view's starting eye: on the line from the objects' centroid to the first camera, 80 % of
-    the way (past that camera's image plane, so its frustum is behind the eye), looking at the
-    centroid with that camera's up. The objects then fill about as much of the view as of its image.
+    """The 3D view's starting eye: behind the first camera and above it, on the line from the objects'
+    centroid through that camera (``EYE_BACK`` times its distance, lifted by ``EYE_LIFT`` times it along
+    the camera's up), looking at the centroid with that camera's up. The camera's frustum then lies
+    between the eye and the objects, in view, and the objects still fill a good part of it.
 
     The viewer's own framing takes in every camera frustum, and the objects (a few cm each, a metre
-    away) end up a small cluster in the middle of the view (a headless screenshot of the web viewer).
+    away) end up a small cluster in the middle of the view (a headless screenshot of the web viewer);
+    an eye inside the first camera's frustum hid every camera.
     """
     objs = [np.asarray(o.T_world_obj, dtype=np.float64)[:3, 3] for o in estimate.objects]
     if not estimate.cameras or not objs:
         return None
     T = np.asarray(min(estimate.cameras, key=lambda c: c.view_id).T_world_cam, dtype=np.float64)
     target = np.mean(objs, axis=0)
-    eye = target + 0.8 * (T[:3, 3] - target)
-    if np.linalg.norm(eye - target) < 1e-6:
+    distance = float(np.linalg.norm(T[:3, 3] - target))
+    if distance < 1e-6:
         return None
-    # Camera frames are RDF: the camera's y axis points down its image.
-    return rrb.EyeControls3D(position=eye, look_target=target, eye_up=-T[:3, 1])
+    up = -T[:3, 1]  # camera frames are RDF: the camera's y axis points down its image
+    eye = target + EYE_BACK * (T[:3, 3] - target) + EYE_LIFT * distance * up
+    return rrb.EyeControls3D(position=eye, look_target=target, eye_up=up)
 
 
 def scene_blueprint(scenes: Sequence[tuple[SceneProblem, SceneEstimate]]) -> rrb.Blueprint:
@@ -477,140 +476,3 @@ def save_scenes_rrd(
     rec.disconnect()
     atomic_write_bytes(path, data)
     return path
-
-
-def rerun_command() -> list[str]:
-    """The command that runs the ``rerun`` viewer shipped with rerun-sdk: its binary itself when it is
-    there (``python -m rerun_cli`` would start it as a grandchild, which outlives a killed parent)."""
-    try:
-        import rerun_cli
-
-        binary = Path(rerun_cli.__file__).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
-        if binary.is_file() and os.access(binary, os.X_OK) and sys.platform != "darwin":
-            return [str(binary)]
-    except ImportError:
-        pass
-    return [sys.executable, "-m", "rerun_cli"]
-
-
-class ViewerError(RuntimeError):
-    """The viewer could not start or stopped with an error; the message says what to do."""
-
-
-def has_display() -> bool:
-    """Whether a native window can open: always on macOS/Windows, on Linux with X11 or Wayland."""
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
-
-
-def check_port_free(port: int, what: str) -> None:
-    """Raise ViewerError if ``port`` on 127.0.0.1 cannot be bound (in use, or not allowed)."""
-    if not 0 < int(port) < 65536:
-        raise ViewerError(f"{what} port {port} is not in 1..65535")
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        try:
-            sock.bind(("127.0.0.1", int(port)))
-        except OSError as exc:
-            raise ViewerError(
-                f"{what} port {port} on 127.0.0.1 is not free ({exc.strerror}); pick another"
-            ) from None
-
-
-def _run_viewer(cmd: list[str], ready: Callable[[], bool] | None, on_ready: Callable[[], None] | None) -> int:
-    """Run the viewer, relaying its stderr; an ``Error:`` line or a non-zero status is a failure.
-
-    rerun's viewer prints ``Error: ...`` and exits 0 when it cannot start (no display, port taken),
-    so the status alone does not tell. ``ready`` is polled until true (the web server answering),
-    then ``on_ready`` runs once.
-    """
-    # The viewer (and its web server) dies with this process, even one stopped by SIGTERM or SIGKILL.
-    proc = subprocess.Popen(
-        cmd, stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=dies_with_parent()
-    )
-    previous = signal.getsignal(signal.SIGTERM)
-
-    def on_sigterm(signum, frame) -> None:  # and SIGTERM ends it cleanly where PDEATHSIG does not exist
-        proc.terminate()
-        raise SystemExit(128 + signum)
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_sigterm)
-    errors: list[str] = []
-
-    def relay() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            sys.stderr.write(line)
-            if "Error:" in line or "error:" in line.split("]", 1)[0]:
-                errors.append(line.strip())
-
-    thread = threading.Thread(target=relay, daemon=True)
-    thread.start()
-    try:
-        if ready is not None:
-            while proc.poll() is None and not ready():
-                time.sleep(0.1)
-            if proc.poll() is None and on_ready is not None:
-                on_ready()
-        code = proc.wait()
-    except KeyboardInterrupt:
-        proc.terminate()
-        proc.wait()
-        return 0
-    finally:
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, previous)
-    thread.join(timeout=2)
-    if errors:
-        raise ViewerError(f"the rerun viewer failed: {errors[-1]}")
-    if code != 0:
-        raise ViewerError(f"the rerun viewer exited with status {code}")
-    return 0
-
-
-def open_viewer(rrd_path: str | Path) -> int:
-    """Open the native rerun viewer on a saved recording; blocks until it is closed.
-
-    Raises ViewerError when there is no display (pointing at ``--web``) or the viewer fails.
-    """
-    if not has_display():
-        raise ViewerError(
-            "no display to open a window on (DISPLAY/WAYLAND_DISPLAY unset); "
-            "use `sceneopt view FILE --web` and open the printed address in a browser"
-        )
-    return _run_viewer([*rerun_command(), str(rrd_path)], None, None)
-
-
-def _answers(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.settimeout(0.2)
-        return sock.connect_ex(("127.0.0.1", int(port))) == 0
-
-
-def serve_web_viewer(
-    rrd_path: str | Path,
-    *,
-    web_port: int = 9090,
-    grpc_port: int = 9876,
-    on_ready: Callable[[], None] | None = None,
-) -> int:
-    """Serve the web viewer for a saved recording on 127.0.0.1 only (never on all interfaces).
-
-    Blocks until interrupted. Both ports are checked first (ViewerError if taken); ``on_ready`` runs
-    once the web server answers, so "serving" is printed only when it is true.
-    """
-    check_port_free(web_port, "web viewer")
-    check_port_free(grpc_port, "gRPC")
-    cmd = [
-        *rerun_command(),
-        str(rrd_path),
-        "--serve-web",
-        "--bind",
-        "127.0.0.1",
-        "--web-viewer-port",
-        str(web_port),
-        "--port",
-        str(grpc_port),
-    ]
-    return _run_viewer(cmd, lambda: _answers(web_port), on_ready)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from eprogdr.errors import InputError
-from eprogdr.geometry import is_rotation
+from eprogdr.geometry import check_pose, is_rotation
 from sceneopt.problem import SceneDetection
 
 
@@ -52,14 +52,6 @@ def sqrt_information(cov: np.ndarray, where: str) -> tuple[np.ndarray, float]:
     return R, float(-np.sum(np.log(np.diag(L))))
 
 
-def check_pose(T: np.ndarray, where: str) -> np.ndarray:
-    """A finite rigid (4, 4) transform, or InputError naming ``where``."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not bool(is_rotation(T[:3, :3], 1e-5)):
-        raise InputError("expected a finite rigid (4, 4) transform", field=where)
-    return T
-
-
 def detection_mixture(det: SceneDetection) -> DetectionMixture:
     """Validate a detection's components (+ outlier) and precompute R_k, log c_k."""
     where = f"detections[{det.index}]"
@@ -72,7 +64,7 @@ def detection_mixture(det: SceneDetection) -> DetectionMixture:
         if not (np.isfinite(w) and w > 0.0):
             raise InputError(f"weight must be finite and > 0, got {w}", field=f"{cw}.weight")
         R, logdet = sqrt_information(comp.covariance, f"{cw}.covariance")
-        Z.append(check_pose(comp.T_cam_obj, f"{cw}.T_cam_obj"))
+        Z.append(check_pose(comp.T_cam_obj, field=f"{cw}.T_cam_obj"))
         covs.append(np.asarray(comp.covariance, dtype=np.float64))
         Rs.append(R)
         logc.append(np.log(w) + logdet)
