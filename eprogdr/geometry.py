@@ -276,6 +276,37 @@ def nearest_symmetry(M: np.ndarray, symmetries: np.ndarray, corners: np.ndarray)
     return np.argmin(feats @ W + c, axis=-1)
 
 
+def projection_information(
+    T_cam_obj: np.ndarray, K: np.ndarray, points: np.ndarray, sigma_px: float, min_depth: float | None = None
+) -> np.ndarray:
+    """(6, 6) Fisher information of the pixel projections of ``points`` (P, 3, model frame, metres)
+    about the body-frame tangent ξ = [ω, v] of ``T_cam_obj · Exp(ξ)`` (GTSAM's convention), under
+    isotropic pixel noise ``sigma_px``: Σ_i J_iᵀ J_i / σ², J_i = ∂π(K T Exp(ξ) p_i)/∂ξ — the inverse
+    of the Cramér-Rao bound of the pose from these points. With ``min_depth``, points at depth ≤ it
+    count nothing (all zero when none is in front); without, every point counts (they must be in
+    front)."""
+    T = np.asarray(T_cam_obj, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    pts = np.asarray(points, dtype=np.float64)
+    pc = pts @ R.T + t
+    if min_depth is not None:
+        front = pc[:, 2] > min_depth
+        if not front.any():
+            return np.zeros((6, 6))
+        pts, pc = pts[front], pc[front]
+    fx, fy = K[0, 0], K[1, 1]
+    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
+    J_proj = np.zeros((len(pc), 2, 3))
+    J_proj[:, 0, 0] = fx / z
+    J_proj[:, 0, 2] = -fx * x / z**2
+    J_proj[:, 1, 1] = fy / z
+    J_proj[:, 1, 2] = -fy * y / z**2
+    # d p_cam / d ξ = R [-[p]x, I] for p_cam = R Exp(ξ) p + t
+    J_pt = np.concatenate([-R @ hat(pts), np.broadcast_to(R, (len(pc), 3, 3))], axis=2)  # (P, 3, 6)
+    J = np.einsum("pij,pjk->pik", J_proj, J_pt).reshape(-1, 6)
+    return J.T @ J / sigma_px**2
+
+
 # ------------------------------------------------------------------------------------------ validation
 # The one set of rules for the poses, rotations and intrinsics a user gives (files, the API). Each
 # check raises InputError naming ``path`` and ``field``, ``where`` (e.g. ``"im_id 3"``) prefixing the

@@ -298,11 +298,16 @@ def view(
         raise typer.Exit(code=1) from None
 
 
-# `sceneopt run` and `sceneopt demo` live in sceneopt.cli_run (the whole job from images).
+# `sceneopt run` and `sceneopt demo` live in sceneopt.cli_run (the whole job from images),
+# `sceneopt live` in sceneopt.cli_live, `sceneopt next-view` in sceneopt.cli_next_view.
+from sceneopt.cli_live import live_command  # noqa: E402
+from sceneopt.cli_next_view import next_view_command  # noqa: E402
 from sceneopt.cli_run import demo_command, run_command  # noqa: E402
 
 app.command("run")(run_command)
 app.command("demo")(demo_command)
+app.command("live")(live_command)
+app.command("next-view")(next_view_command)
 
 
 if __name__ == "__main__":

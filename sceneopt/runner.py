@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -104,6 +105,7 @@ RUN_OUTPUTS = (
     "scene.json",
     "scene.rrd",
     "scores.json",
+    "run_inputs.json",
 )
 DEPTH_SPREAD_WARNING = 0.3
 """A run without depth warns when the median 90 % depth interval of its distributions is wider than
@@ -454,6 +456,13 @@ def _write_outputs(
         writers["scene.rrd"] = recording
     if scores is not None:
         writers["scores.json"] = lambda p: atomic_write_text(p, scores_json(scores))
+    # Where the run's images and models are, for what reads the run folder later (sceneopt next-view).
+    where = {
+        "images": str(images.root.resolve()),
+        "models": inputs.models_source,
+        "cameras": inputs.cameras,
+    }
+    writers["run_inputs.json"] = lambda p: atomic_write_text(p, json.dumps(where, indent=1) + "\n")
     return write_run_folder(run_folder, writers)
 
 

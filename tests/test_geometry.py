@@ -90,3 +90,24 @@ def test_batched_inverse_and_rotation_checks():
     w = np.array([0.3, -0.2, 0.1])
     np.testing.assert_allclose(rotation_angle(so3_exp(w)), np.linalg.norm(w))
     np.testing.assert_allclose(so3_log(so3_exp(w)), w, atol=1e-12)
+
+
+def test_projection_information_is_the_gauss_newton_information_of_finite_differences():
+    from eprogdr.geometry import make_pose, projection_information, se3_exp, so3_exp
+
+    rng = np.random.default_rng(3)
+    T = make_pose(so3_exp(rng.normal(size=3) * 0.5), [0.05, -0.02, 0.6])
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 480.0, 240.0], [0.0, 0.0, 1.0]])
+    pts = rng.uniform(-0.05, 0.05, size=(12, 3))
+
+    def project(xi):
+        P = T @ se3_exp(xi)
+        pc = pts @ P[:3, :3].T + P[:3, 3]
+        return (pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]).ravel()
+
+    eps = 1e-6
+    J = np.stack([(project(eps * e) - project(-eps * e)) / (2 * eps) for e in np.eye(6)], axis=1)
+    np.testing.assert_allclose(projection_information(T, K, pts, 2.0), J.T @ J / 4.0, rtol=1e-5, atol=1e-3)
+    # Points behind the camera count nothing where asked; none in front gives zero information.
+    behind = make_pose(np.eye(3), [0.0, 0.0, -1.0])
+    assert not projection_information(behind, K, pts, 2.0, min_depth=0.01).any()

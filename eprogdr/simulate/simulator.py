@@ -39,7 +39,16 @@ from eprogdr.bop.symmetry import symmetry_transforms
 from eprogdr.config_io import build_config, read_mapping
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
-from eprogdr.geometry import adjoint, bbox_corners, hat, invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from eprogdr.geometry import (
+    adjoint,
+    bbox_corners,
+    invert_pose,
+    make_pose,
+    projection_information,
+    se3_exp,
+    se3_log,
+    so3_exp,
+)
 
 _LOG_2 = math.log(2.0)
 
@@ -186,18 +195,7 @@ def laplace_covariance(
     ray to the object centre (added as covariance).
     """
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
-    pc = corners @ R.T + t  # (P, 3)
-    fx, fy = K[0, 0], K[1, 1]
-    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
-    J_proj = np.zeros((len(pc), 2, 3))
-    J_proj[:, 0, 0] = fx / z
-    J_proj[:, 0, 2] = -fx * x / z**2
-    J_proj[:, 1, 1] = fy / z
-    J_proj[:, 1, 2] = -fy * y / z**2
-    # d p_cam / d ξ = R [-[p]x, I]
-    J_pt = np.concatenate([-R @ hat(corners), np.broadcast_to(R, (len(pc), 3, 3))], axis=2)  # (P, 3, 6)
-    J = np.einsum("pij,pjk->pik", J_proj, J_pt).reshape(-1, 6)
-    info = J.T @ J / sigma_px**2
+    info = projection_information(T_cam_obj, K, corners, sigma_px)
     cov = np.linalg.inv(info + 1e-9 * np.eye(6) * np.trace(info))
     if depth_sigma > 0:
         ray = t / np.linalg.norm(t)

@@ -42,6 +42,7 @@ class RunInputs:
     detections: the boxes of this scene (``--detections`` or ``--gt-boxes``). estimator_file,
     detector_file, detections_file: the files behind them (None where given as objects). notes: what
     the user should read about the inputs (a mesh's guessed units, suggested symmetries).
+    models_source: how ``--models`` named them (``demo``, a folder or a mesh file; None for a mapping).
     """
 
     images: ImageSet
@@ -57,6 +58,7 @@ class RunInputs:
     detector_file: Path | None = None
     detections_file: Path | None = None
     notes: tuple[str, ...] = ()
+    models_source: str | None = None
 
 
 def load_inputs(
@@ -127,7 +129,14 @@ def load_inputs(
         detector_file=det_file,
         detections_file=det_file if detections is not None else None,
         notes=tuple(notes),
+        models_source=_models_source(models, models_dir),
     )
+
+
+def _models_source(models: Any, models_dir: Path | None) -> str | None:
+    if isinstance(models, (str, Path)):
+        return str(models) if str(models) == DEMO else str(Path(models).resolve())
+    return None if models_dir is None else str(models_dir.resolve())
 
 
 def scene_detections(

@@ -377,8 +377,11 @@ def _scene_eye(estimate: SceneEstimate) -> rrb.EyeControls3D | None:
     return rrb.EyeControls3D(position=eye, look_target=target, eye_up=up)
 
 
-def scene_blueprint(scenes: Sequence[tuple[SceneProblem, SceneEstimate]]) -> rrb.Blueprint:
-    """One tab per scene: its 3D view beside a grid of its cameras' image views."""
+def scene_blueprint(
+    scenes: Sequence[tuple[SceneProblem, SceneEstimate]], timeline: str = TIMELINE
+) -> rrb.Blueprint:
+    """One tab per scene: its 3D view beside a grid of its cameras' image views; the time panel opens
+    on ``timeline`` (a live recording's is the view timeline)."""
     tabs = []
     for problem, estimate in scenes:
         root = scene_root(problem.scene_id)
@@ -402,7 +405,7 @@ def scene_blueprint(scenes: Sequence[tuple[SceneProblem, SceneEstimate]]) -> rrb
         )
     # The time panel opens on the solver timeline: every pose is logged on it (per solver step), so
     # on any other timeline (the viewer picks log_time first) objects and cameras sit at the origin.
-    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=TIMELINE), collapse_panels=False)
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=timeline), collapse_panels=False)
 
 
 def ground_truth_in_estimate_frame(scene: Scene, estimate: SceneEstimate) -> list[tuple[int, np.ndarray]]:
