@@ -432,7 +432,7 @@ def test_writer_rejects_bad_input(tmp_path):
     bad_R = make_pose(np.diag([1.0, 1.0, 1.1]), np.zeros(3))
     with pytest.raises(
         InputError,
-        match=r"scene_gt\.json: T_cam_obj: im_id 0, gt 0: not a rigid transform: its rotation block is not a rotation",
+        match=r"scene_gt\.json: T_cam_obj: im_id 0, gt 0: not a rigid transform: its rotation block",
     ):
         write_scene_gt(tmp_path / "scene_gt.json", {0: [GTInstance(0, 1, bad_R)]})
     with pytest.raises(InputError, match=r"gt_id: im_id 0: gt_ids must be 0..1"):

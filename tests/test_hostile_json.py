@@ -1,5 +1,6 @@
-"""JSON that is hostile rather than wrong (numbers no reader can use, deep nesting, duplicate keys, ids of other digits; values refused late): each
-case is refused when the file is read, in one line naming the file and the place or field.
+"""JSON that is hostile rather than wrong (numbers no reader can use, deep nesting, duplicate keys,
+ids of other digits; values that used to be refused late): each case is refused when the file is
+read, in one line naming the file and the place or field.
 
 The reading layer (``eprogdr.bop.json_io.read_json``) refuses what no reader could use (integers beyond
 int64, numbers beyond a double, nesting too deep for the parser, duplicate keys); the field readers
