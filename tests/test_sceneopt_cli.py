@@ -279,6 +279,13 @@ def test_support_policy_drops_lone_outliers_and_says_so(exact_run, tiny_multivie
     r = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "default")
     assert r.exit_code == 0, r.output
     assert "1 objects not fused" in r.output
+    # One summary line; --verbose lists each object not fused.
+    text = " ".join(r.output.split())
+    assert "(--verbose lists them)" in text and "not fused: 1 of its 1 views" not in text
+    rv = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "verbose", "--verbose")
+    assert rv.exit_code == 0, rv.output
+    listed = [ln for ln in rv.output.splitlines() if "not fused:" in ln and "views support" in ln]
+    assert len(listed) == 1 and f"(obj {lone.distribution.obj_id})" in listed[0]
     r1 = _invoke_optimize(tiny_multiview_dataset, path, tmp_path / "all", "--min-views", "1")
     assert r1.exit_code == 0, r1.output
     assert "not fused" not in r1.output.split("fused")[-1]

@@ -108,6 +108,15 @@ def test_plain_folder_with_a_detections_file_and_unknown_cameras(scene_dir, ckpt
     assert r.exit_code == 0, r.output
     assert "cameras unknown" in r.output and (out / MANIFEST).is_file()
     assert not (out / "scores.json").exists()  # no ground truth in a plain folder
+    assert "scoring" not in r.output  # and no scoring stage to show
+    # Without ground truth the run still says what it found: one row per object, where, seen by whom.
+    from sceneopt.outputs.export import load_scene_json
+
+    (scene,) = load_scene_json(out / "scene.json")
+    assert "objects" in r.output and "x, y, z (m)" in r.output
+    for o in scene.objects:
+        t = o.T_world_obj[:3, 3]
+        assert f"{t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}" in r.output
 
 
 def test_python_api_runs_without_an_output_folder(scene_dir, ckpt):
