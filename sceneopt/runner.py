@@ -47,6 +47,7 @@ from sceneopt.job.inputs import (
     check_detections,
     detector_path,
     estimator_path,
+    evaluation_models,
     ground_truth_boxes,
     input_files,
     load_detector,
@@ -287,8 +288,8 @@ def _run_stages(
 
     t0 = time.perf_counter()
     scores = None
-    scored = image_set.as_dataset(inputs.models, inputs.eval_models)
     if image_set.has_ground_truth:
+        scored = image_set.as_dataset(inputs.models, evaluation_models(image_set, inputs.models))
         scores = score_pair(scored, image_set.split, single, fused)
         if progress is not None:
             progress("score", 1, 1)

@@ -36,8 +36,8 @@ DetectionSource = Literal["--detector", "--detections", "--gt-boxes"]
 class RunInputs:
     """A run's inputs, loaded and checked.
 
-    models_dir: the models folder (None for ``demo`` or a mapping). eval_models: the models the
-    scores use (:func:`evaluation_models`). cameras: ``known`` | ``unknown`` (``auto`` resolved).
+    models_dir: the models folder (None for ``demo`` or a mapping). cameras: ``known`` | ``unknown``
+    (``auto`` resolved).
     source: where the 2D boxes come from; detector: the built-in detector (``--detector``);
     detections: the boxes of this scene (``--detections`` or ``--gt-boxes``). estimator_file,
     detector_file, detections_file: the files behind them (None where given as objects). notes: what
@@ -48,7 +48,6 @@ class RunInputs:
     images: ImageSet
     models: Mapping[int, ObjectModel]
     models_dir: Path | None
-    eval_models: Mapping[int, ObjectModel]
     cameras: str
     estimator: Estimator
     source: DetectionSource
@@ -119,7 +118,6 @@ def load_inputs(
         images=image_set,
         models=model_map,
         models_dir=models_dir,
-        eval_models=evaluation_models(image_set, model_map),
         cameras=mode,
         estimator=est,
         source=given[0],  # type: ignore[arg-type]
