@@ -184,7 +184,7 @@ def rank_views(
                 continue
             if m.entropy > MIN_ENTROPY:
                 masks = silhouettes(
-                    meshes[i], m.poses, cand.T_world_cam, cand.K, cand.width, cand.height, scale
+                    meshes[i], m.poses, cand.T_world_cam, cand.K, cand.width, cand.height, mode_scale
                 )
                 sep[c, i] = mode_separation(masks, m.posteriors)
         t2 = time.perf_counter()
