@@ -148,6 +148,23 @@ def check_precision(value: Any, field: str = "precision") -> None:
 
 MAX_STEPS = 10**8
 """The most steps (and warm-up steps) a config may ask for."""
+MAX_BATCH_SIZE = 4096
+"""The largest global batch a training config may ask for (GDRNPP trains with 48 and 72)."""
+MAX_SEED = 2**32 - 1
+MAX_WORKERS = 256
+MAX_THREADS = 4096
+
+
+def check_val_scenes(value: Any, field: str = "val_scenes") -> None:
+    """The scenes held out for validation: an integer >= 1 (training validates on scenes it does not
+    train on)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value < 1:
+        raise InputError(
+            f"expected the number of scenes held out for validation (>= 1), got {value}: "
+            "training validates on scenes it does not train on",
+            field=field,
+        )
+    check_int(value, field, lo=1, hi=10**6)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from eprogdr.config_io import (
+    MAX_BATCH_SIZE,
+    MAX_SEED,
     MAX_STEPS,
+    MAX_THREADS,
+    MAX_WORKERS,
     OptimConfig,
     Precision,
     build_config,
@@ -23,16 +27,15 @@ from eprogdr.config_io import (
     check_object_ids,
     check_precision,
     check_split,
+    check_val_scenes,
     config_to_dict,
     read_config,
 )
 from eprogdr.errors import InputError
 from eprogdr.net.weights import check_pretrained
 
-MAX_BATCH_SIZE = 4096
 MAX_INPUT_SIDE = 4096
 MAX_CHANNELS = 4096
-MAX_SEED = 2**32 - 1
 
 
 def _positive_int(obj: Any, *names: str, hi: int | None = None) -> None:
@@ -165,15 +168,9 @@ class DetectorTrainConfig:
             check_int(getattr(self, name), name, lo=1, hi=MAX_STEPS)
         check_int(self.patience, "patience", lo=0, hi=MAX_STEPS)
         check_int(self.val_max_images, "val_max_images", lo=1, hi=10**6)
-        if isinstance(self.val_scenes, int) and not isinstance(self.val_scenes, bool) and self.val_scenes < 1:
-            raise InputError(
-                f"expected the number of scenes held out for validation (>= 1), got {self.val_scenes}: "
-                "training validates on scenes it does not train on",
-                field="val_scenes",
-            )
-        check_int(self.val_scenes, "val_scenes", lo=1, hi=10**6)
-        check_int(self.num_workers, "num_workers", lo=0, hi=256)
-        check_int(self.threads, "threads", lo=0, hi=4096)
+        check_val_scenes(self.val_scenes)
+        check_int(self.num_workers, "num_workers", lo=0, hi=MAX_WORKERS)
+        check_int(self.threads, "threads", lo=0, hi=MAX_THREADS)
         check_int(self.seed, "seed", lo=0, hi=MAX_SEED)
         check_precision(self.precision)
         if not isinstance(self.channels_last, bool):

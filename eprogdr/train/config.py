@@ -15,7 +15,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from eprogdr.config_io import (
+    MAX_BATCH_SIZE,
+    MAX_SEED,
     MAX_STEPS,
+    MAX_THREADS,
+    MAX_WORKERS,
     OptimConfig,
     Precision,
     build_config,
@@ -25,6 +29,7 @@ from eprogdr.config_io import (
     check_object_ids,
     check_precision,
     check_split,
+    check_val_scenes,
     config_to_dict,
     read_config,
 )
@@ -33,12 +38,7 @@ from eprogdr.errors import InputError
 from eprogdr.net.config import NetworkConfig
 
 Phase = Literal[1, 2]
-MAX_BATCH_SIZE = 4096
-"""The largest global batch a config may ask for (GDRNPP trains with 48 and 72)."""
-MAX_SEED = 2**32 - 1
 MAX_MODEL_POINTS = 100_000
-MAX_WORKERS = 256
-MAX_THREADS = 4096
 
 __all__ = [
     "MAX_BATCH_SIZE",
@@ -149,13 +149,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_split(self.split)
-        if isinstance(self.val_scenes, int) and not isinstance(self.val_scenes, bool) and self.val_scenes < 1:
-            raise InputError(
-                f"expected the number of scenes held out for validation (>= 1), got {self.val_scenes}: "
-                "training validates on scenes it does not train on",
-                field="val_scenes",
-            )
-        check_int(self.val_scenes, "val_scenes", lo=1, hi=10**6)
+        check_val_scenes(self.val_scenes)
         check_int(self.val_max_rois, "val_max_rois", lo=1, hi=10**6)
         check_int(self.num_workers, "num_workers", lo=0, hi=MAX_WORKERS)
         check_int(self.threads, "threads", lo=0, hi=MAX_THREADS)
