@@ -1,6 +1,7 @@
 """bench/next_view.py: where to take the next picture, in a closed loop on held-out scenes.
 
-Usage: python bench/next_view.py [--scenes 4] [--add 6] [--candidates 32] [--seed 808] [--json OUT]
+Usage: python bench/next_view.py [--source both] [--scenes 4] [--add 6] [--candidates 32] [--seed 808]
+       [--estimator demo] [--detector demo] [--no-depth] [--threads 1] [--json OUT]
 
 Held-out synthetic scenes of the demo objects (``eprogdr.synth``, a seed nothing was trained or tuned
 on), each seen by 2 starting views. Views are then added one at a time, chosen among the candidate
@@ -11,20 +12,27 @@ policy at each step) by
 - ``random``: a random candidate (the scene's own generator);
 - ``farthest``: the candidate farthest from the cameras so far.
 
-After each added view the scene is fused again (``sceneopt.job.fuse.optimize``, max-sum, known
-cameras) and scored: BOP19 AR of the fused scene reprojected into the two starting views (fixed
-targets, so that every policy and view count is scored on the same ground truth).
+After each added view the scene is fused again (max-sum, known cameras) and scored: BOP19 AR of the
+fused scene reprojected into the two starting views (fixed targets, so that every policy and view
+count is scored on the same ground truth). Two sources of a view's distributions (``--source``; both
+by default, each with its own table and targets):
 
-The distributions of a view come from the simulated-distribution source (``eprogdr.simulate``) in its
-**view-dependent** scenario, from ground truth at the chosen camera: an instance is *clear* (one
+**simulated** — the policy judged apart from the estimator's quality. The whole scene is fused again
+after each view (``sceneopt.job.fuse.optimize``). The distributions of a view come from the
+simulated-distribution source (``eprogdr.simulate``) in its **view-dependent** scenario, from ground
+truth at the chosen camera: an instance is *clear* (one
 mode) from a camera where its true pose and its most confusable wrong pose
 (``eprogdr.simulate.confusable_transform``) project apart — their model points lie farther apart on
 average, relative to the object's image size and symmetry-aware, than from half the directions
 around the object (``CLEAR_QUANTILE``) — and *ambiguous* elsewhere, with the wrong mode weighted
 slightly higher (as in ``bench/sceneopt.py``'s view-dependent scenario). Visibility at a candidate is
-rendered (``eprogdr.render``), so an occluded instance is missed. The policy is judged apart from the
-estimator's quality this way; the run with the shipped estimator (images rendered at the chosen
-cameras) is not built yet and is printed as such.
+rendered (``eprogdr.render``), so an occluded instance is missed. Images of 320x240.
+
+**estimator** — the whole job. The image (RGB and depth) at the chosen camera is rendered by
+``eprogdr.synth`` from the scene's own plan (its layout, table, distractors and light: the starting
+views are the bytes on disk), and added to a ``sceneopt.live.LiveScene`` with the shipped detector and
+estimator (``--estimator``, ``--detector``; depth unless ``--no-depth``), which detects, estimates,
+associates and updates iSAM2. Images of 640x480, the size the shipped models were trained on.
 
 It prints AR against the number of added views per policy (mean over scenes, and the spread between
 scenes), the seconds per added view by stage, and the targets: NBV reaches, with at most half the
@@ -46,6 +54,7 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -56,13 +65,19 @@ from eprogdr.metrics.evaluate import evaluate  # noqa: E402
 from eprogdr.render import RenderInstance, render_scene  # noqa: E402
 from eprogdr.simulate import Simulator, SimulatorConfig, confusable_transform  # noqa: E402
 from eprogdr.synth import SynthConfig, generate_dataset  # noqa: E402
+from eprogdr.synth.object_set import build_catalog, load_object_set  # noqa: E402
+from eprogdr.synth.scene import RenderedImage, SceneContext, plan_scene, render_image  # noqa: E402
 from sceneopt.frontend.problems import object_geometry  # noqa: E402
 from sceneopt.job.fuse import optimize  # noqa: E402
+from sceneopt.job.inputs import load_detector, load_estimator  # noqa: E402
+from sceneopt.live import LiveScene  # noqa: E402
 from sceneopt.nbv import default_candidates, next_best_views  # noqa: E402
 from sceneopt.outputs.export import scene_to_pose_estimates  # noqa: E402
 from sceneopt.pipeline import PipelineOptions, SupportPolicy  # noqa: E402
 
 POLICIES = ("nbv", "random", "farthest")
+SOURCES = ("simulated", "estimator")
+IMAGE_SIZE = {"simulated": (320, 240), "estimator": (640, 480)}
 CLEAR_QUANTILE = 0.5
 """An instance is clear from a camera where its true and confusable poses' model points lie farther
 apart on average (relative to its image size) than they do from this fraction of all view directions
@@ -234,112 +249,209 @@ class ViewSource:
         return out
 
 
-def _fuse(views: _Views, dists, size):
+def _fuse(views: _Views, dists):
     options = PipelineOptions(support=SupportPolicy(min_views=2))
-    return optimize(views, dists, split="test", cameras="known", options=options)[0]
+    solved = optimize(views, dists, split="test", cameras="known", options=options)[0]
+    return solved.estimate, solved.problem
 
 
-def _score(views: _Views, solved, start: tuple[int, ...]) -> float:
+def _score(views: _Views, estimate, problem, start: tuple[int, ...]) -> float:
     """AR of the fused scene in the starting views (their ground truth only)."""
     fixed = _Views(views._ds, views.scene_id, views.size)
     fixed.records = {i: views.records[i] for i in start}
-    rows = [e for e in scene_to_pose_estimates(solved.estimate, solved.problem) if e.im_id in start]
+    rows = [e for e in scene_to_pose_estimates(estimate, problem) if e.im_id in start]
     return float(evaluate(fixed, "test", rows, progress=False).overall.ar)
 
 
-def _choose(policy: str, cands, solved, models, rng, cams) -> int:
+def _choose(policy: str, cands, estimate, problem, models, rng, cams) -> int:
     if policy == "random":
         return int(rng.integers(len(cands)))
     if policy == "farthest":
         d = [min(np.linalg.norm(c.position - p) for p in cams) for c in cands]
         return int(np.argmax(d))
-    best = next_best_views(solved.estimate, solved.problem, models, cands, k=1)[0]
+    best = next_best_views(estimate, problem, models, cands, k=1)[0]
     return next(i for i, c in enumerate(cands) if np.allclose(c.T_world_cam, best.T_world_cam))
 
 
-def run_scene(ds: BopDataset, sid: int, policy: str, args, size) -> tuple[list[float], dict[str, float]]:
-    models = ds.models()
-    views = _Views(ds, sid, size)
-    start = tuple(sorted(views.records))
-    objects = _world_objects(views.records.values())
-    source = ViewSource(models, seed=args.seed + 17 * sid, size=size)
-    rng = np.random.default_rng(args.seed + sid)
-    seconds = dict.fromkeys(("simulate", "fuse", "choose", "score"), 0.0)
-    t0 = time.perf_counter()
-    dists = [d for i in start for d in source(views.records[i])]
-    seconds["simulate"] += time.perf_counter() - t0
-    t0 = time.perf_counter()
-    solved = _fuse(views, dists, size)
-    seconds["fuse"] += time.perf_counter() - t0
-    ars = [_score(views, solved, start)]
-    K = views.records[start[0]].camera.K
-    for _ in range(args.add):
+class SimulatedLoop:
+    """The simulated source: distributions from ground truth at the camera, the scene fused in batch."""
+
+    stages = ("simulate", "fuse", "choose", "score")
+
+    def __init__(self, ds: BopDataset, sid: int, args, size):
+        self.views = _Views(ds, sid, size)
+        self.objects = _world_objects(self.views.records.values())
+        self.models = ds.models()
+        self.source = ViewSource(self.models, seed=args.seed + 17 * sid, size=size)
+        self.size = size
+        self.dists: list = []
+
+    def start(self, seconds: dict[str, float]):
         t0 = time.perf_counter()
-        cands = default_candidates(solved.estimate, solved.problem.views, args.candidates)
-        cams = [views.records[i].camera.T_world_cam[:3, 3] for i in views.records]
-        pick = cands[_choose(policy, cands, solved, models, rng, cams)]
-        seconds["choose"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        im_id = max(views.records) + 1
-        rec = _record_at(sid, im_id, pick.T_world_cam, K, size, objects, models)
-        views.records[im_id] = rec
-        dists += source(rec)
+        self.dists = [d for i in sorted(self.views.records) for d in self.source(self.views.records[i])]
         seconds["simulate"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        solved = _fuse(views, dists, size)
+        fused = _fuse(self.views, self.dists)
         seconds["fuse"] += time.perf_counter() - t0
+        return fused
+
+    def add(self, im_id: int, T_world_cam: np.ndarray, seconds: dict[str, float]):
         t0 = time.perf_counter()
-        ars.append(_score(views, solved, start))
+        K = self.views.records[min(self.views.records)].camera.K
+        rec = _record_at(self.views.scene_id, im_id, T_world_cam, K, self.size, self.objects, self.models)
+        self.views.records[im_id] = rec
+        self.dists += self.source(rec)
+        seconds["simulate"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fused = _fuse(self.views, self.dists)
+        seconds["fuse"] += time.perf_counter() - t0
+        return fused
+
+
+class SceneRenderer:
+    """Images of one held-out scene at any camera, from the scene's own plan (``eprogdr.synth``): its
+    layout, table, distractors and light; an image id's noise and backdrop streams as synth draws
+    them, so the starting views come out as the bytes on disk."""
+
+    def __init__(self, config: SynthConfig, scene_id: int):
+        models = load_object_set(config)
+        self.ctx = SceneContext.build(config, models, build_catalog(models, demo=config.models_path is None))
+        self.plan = plan_scene(self.ctx, scene_id)
+        self.scene_id = scene_id
+
+    def render(self, im_id: int, T_world_cam: np.ndarray | None = None) -> RenderedImage:
+        """Image ``im_id`` at ``T_world_cam`` (None: the scene's own camera of that image)."""
+        plan = self.plan
+        if T_world_cam is not None:
+            n = max(im_id + 1, len(plan.T_world_cams))
+            cams = np.repeat(np.asarray(T_world_cam, dtype=np.float64)[None], n, axis=0)
+            light = np.repeat(plan.light_world[:1], n, axis=0)  # one light: a static scene
+            plan = dataclasses.replace(plan, T_world_cams=cams, light_world=light)
+        return render_image(self.ctx, plan, self.scene_id, im_id)
+
+    def depth_m(self, img: RenderedImage) -> np.ndarray:
+        """(H, W) metres of an image's raw depth (0: none)."""
+        return img.depth_raw.astype(np.float64) * self.ctx.config.depth_scale / 1000.0
+
+
+class EstimatorLoop:
+    """The estimator source: images rendered at the camera, the whole job in a LiveScene."""
+
+    stages = ("render", "detect", "estimate", "fuse", "choose", "score")
+
+    def __init__(self, ds: BopDataset, sid: int, args, size, config: SynthConfig, estimator, detector):
+        self.views = _Views(ds, sid, size)
+        self.models = ds.models()
+        self.renderer = SceneRenderer(config, sid)
+        self.use_depth = args.depth
+        self.live = LiveScene(self.models, estimator, detector, cameras="known", scene_id=sid)
+
+    def _add(self, im_id: int, T_world_cam: np.ndarray | None, seconds: dict[str, float]):
+        t0 = time.perf_counter()
+        img = self.renderer.render(im_id, T_world_cam)
+        T = self.renderer.plan.T_world_cams[im_id] if T_world_cam is None else T_world_cam
+        K = self.renderer.ctx.K
+        seconds["render"] += time.perf_counter() - t0
+        if im_id not in self.views.records:
+            self.views.records[im_id] = ImageRecord(
+                self.views.scene_id, im_id, Camera(K=K, T_world_cam=T), img.gt, None
+            )
+        depth = self.renderer.depth_m(img) if self.use_depth else None
+        self.live.add_view(img.rgb, K, T, depth, view_id=im_id)
+        for stage, secs in self.live.reports[-1].seconds.items():
+            seconds[stage] += secs
+        return self.live.estimate, self.live.problem
+
+    def start(self, seconds: dict[str, float]):
+        for im_id in sorted(self.views.records):
+            fused = self._add(im_id, None, seconds)
+        return fused
+
+    def add(self, im_id: int, T_world_cam: np.ndarray, seconds: dict[str, float]):
+        return self._add(im_id, T_world_cam, seconds)
+
+
+def run_scene(loop, policy: str, args, seed: int) -> tuple[list[float], dict[str, float]]:
+    """AR after 0..args.add added views of one scene under one policy, and seconds per added view."""
+    views = loop.views
+    start = tuple(sorted(views.records))
+    rng = np.random.default_rng(seed)
+    seconds = dict.fromkeys(loop.stages, 0.0)
+    estimate, problem = loop.start(seconds)
+    seconds = dict.fromkeys(loop.stages, 0.0)  # per added view: the start is not counted
+    ars = [_score(views, estimate, problem, start)]
+    for _ in range(args.add):
+        t0 = time.perf_counter()
+        cands = default_candidates(estimate, problem.views, args.candidates)
+        cams = [views.records[i].camera.T_world_cam[:3, 3] for i in views.records]
+        pick = cands[_choose(policy, cands, estimate, problem, loop.models, rng, cams)]
+        seconds["choose"] += time.perf_counter() - t0
+        estimate, problem = loop.add(max(views.records) + 1, pick.T_world_cam, seconds)
+        t0 = time.perf_counter()
+        ars.append(_score(views, estimate, problem, start))
         seconds["score"] += time.perf_counter() - t0
     return ars, {k: v / max(args.add, 1) for k, v in seconds.items()}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    p.add_argument("--scenes", type=int, default=4)
-    p.add_argument("--add", type=int, default=6, help="views added after the 2 starting ones")
-    p.add_argument("--candidates", type=int, default=32)
-    p.add_argument("--seed", type=int, default=808, help="held out: no dataset was trained or tuned on it")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--dataset", type=Path, help="reuse a dataset folder (made if missing)")
-    p.add_argument("--json", type=Path)
-    args = p.parse_args(argv)
-    root = args.dataset or Path(tempfile.mkdtemp(prefix="bench_next_view_"))
-    size = (args.width, args.height)
+def synth_config(n_scenes: int, seed: int, size: tuple[int, int]) -> SynthConfig:
+    """The held-out scenes: 2 starting views each, 4-6 of the demo objects."""
+    return SynthConfig(
+        split="test",
+        n_scenes=n_scenes,
+        views=2,
+        width=size[0],
+        height=size[1],
+        seed=seed,
+        objects_per_scene=(4, 6),
+    )
+
+
+def _dataset(root: Path, args, size) -> tuple[BopDataset, SynthConfig]:
+    config = synth_config(args.scenes, args.seed, size)
     if not (root / "test").is_dir():
-        cfg = SynthConfig(
-            split="test",
-            n_scenes=args.scenes,
-            views=2,
-            width=args.width,
-            height=args.height,
-            seed=args.seed,
-            objects_per_scene=(4, 6),
-        )
-        generate_dataset(root, cfg, show_progress=False)
-    ds = BopDataset(root)
+        generate_dataset(root, config, show_progress=False)
+    return BopDataset(root), config
+
+
+def run_source(source: str, args, root: Path) -> dict:
+    """Every policy on every scene with one source: prints the tables and targets, returns the figures."""
+    size = IMAGE_SIZE[source]
+    ds, config = _dataset(root / f"{size[0]}x{size[1]}", args, size)
     sids = ds.scene_ids("test")[: args.scenes]
+    estimator = detector = None
+    if source == "estimator":
+        models = ds.models()
+        estimator = load_estimator(args.estimator, models, device="cpu")
+        detector = load_detector(args.detector, models, device="cpu")
     ar = {pol: [] for pol in POLICIES}
     secs = {pol: [] for pol in POLICIES}
     for pol in POLICIES:
         for sid in sids:
-            a, s = run_scene(ds, sid, pol, args, size)
+            if source == "simulated":
+                loop = SimulatedLoop(ds, sid, args, size)
+            else:
+                loop = EstimatorLoop(ds, sid, args, size, config, estimator, detector)
+            a, s = run_scene(loop, pol, args, seed=args.seed + sid)
             ar[pol].append(a)
             secs[pol].append(s)
-            console.print(f"{pol:8s} scene {sid}: AR " + " ".join(f"{x:.3f}" for x in a), highlight=False)
+            console.print(
+                f"{source} {pol:8s} scene {sid}: AR " + " ".join(f"{x:.3f}" for x in a), highlight=False
+            )
     mean = {pol: np.mean(ar[pol], axis=0) for pol in POLICIES}
     spread = {pol: np.std(ar[pol], axis=0) for pol in POLICIES}
-    table = Table(
-        title=f"bench/next_view.py: AR against added views ({len(sids)} scenes, simulated, view-dependent)"
+    what = (
+        "simulated, view-dependent"
+        if source == "simulated"
+        else (f"estimator {args.estimator}, detector {args.detector}, {'RGB-D' if args.depth else 'RGB'}")
     )
+    table = Table(title=f"bench/next_view.py: AR against added views ({len(sids)} scenes, {what})")
     table.add_column("added views", justify="right")
     for pol in POLICIES:
         table.add_column(f"{pol} AR (±spread)", justify="right")
     for n in range(args.add + 1):
         table.add_row(str(n), *(f"{mean[pol][n]:.3f} ±{spread[pol][n]:.3f}" for pol in POLICIES))
     console.print(table)
-    stages = Table(title="seconds per added view, by stage (mean over scenes)")
+    stages = Table(title=f"{source}: seconds per added view, by stage (mean over scenes)")
     stages.add_column("policy")
     for k in secs["nbv"][0]:
         stages.add_column(k, justify="right")
@@ -350,20 +462,37 @@ def main(argv=None) -> int:
     reach = mean["nbv"][half] >= mean["random"][args.add] - 1e-9
     floor = all(mean["nbv"][n] >= mean["random"][n] - spread["random"][n] - 1e-9 for n in range(args.add + 1))
     console.print(
-        f"target NBV with {half} added views >= random with {args.add}: {mean['nbv'][half]:.3f} vs "
+        f"{source}: target NBV with {half} added views >= random with {args.add}: {mean['nbv'][half]:.3f} vs "
         f"{mean['random'][args.add]:.3f} {'PASS' if reach else 'MISS'}",
         highlight=False,
     )
     console.print(
-        f"target NBV never below random by more than the spread: {'PASS' if floor else 'MISS'}",
+        f"{source}: target NBV never below random by more than the spread: {'PASS' if floor else 'MISS'}",
         highlight=False,
     )
-    console.print(
-        "target with the shipped estimator (rendered images at the chosen cameras): not measured (not built)",
-        highlight=False,
-    )
+    return {"ar": ar, "seconds": secs}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    p.add_argument("--source", choices=(*SOURCES, "both"), default="both")
+    p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--add", type=int, default=6, help="views added after the 2 starting ones")
+    p.add_argument("--candidates", type=int, default=32)
+    p.add_argument("--seed", type=int, default=808, help="held out: no dataset was trained or tuned on it")
+    p.add_argument("--estimator", default="demo", help="estimator checkpoint (the estimator source)")
+    p.add_argument("--detector", default="demo", help="detector checkpoint (the estimator source)")
+    p.add_argument("--no-depth", dest="depth", action="store_false", help="RGB only (the estimator source)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (the estimator source)")
+    p.add_argument("--dataset", type=Path, help="reuse a dataset folder (made if missing)")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    root = args.dataset or Path(tempfile.mkdtemp(prefix="bench_next_view_"))
+    sources = SOURCES if args.source == "both" else (args.source,)
+    out = {source: run_source(source, args, root) for source in sources}
     if args.json:
-        args.json.write_text(json.dumps({"ar": {k: v for k, v in ar.items()}, "seconds": secs}, indent=1))
+        args.json.write_text(json.dumps(out, indent=1))
     return 0
 
 

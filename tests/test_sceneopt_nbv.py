@@ -114,6 +114,10 @@ def test_mode_separation_is_zero_along_the_flip_and_positive_across():
     assert along.any() and mode_separation(along, p) < 0.05
     assert mode_separation(across, p) > 0.2
     assert mode_separation(across[:1], np.array([1.0])) == 0.0
+    # a mode without posterior weighs nothing (rank_views does not render it)
+    third = silhouettes(mesh, np.eye(4)[None] + 0.0, _camera([3.0, 3.0, 0.5]), far_K, W, H)
+    with_unweighted = np.concatenate([across, third])
+    assert mode_separation(with_unweighted, np.array([0.5, 0.5, 0.0])) == mode_separation(across, p)
 
 
 def test_fisher_term_shrinks_with_distance_and_is_zero_when_unseen():

@@ -183,10 +183,13 @@ def rank_views(
             if vis[c, i] <= 0:
                 continue
             if m.entropy > MIN_ENTROPY:
+                # modes without posterior weigh nothing in the separation: not rendered (the other
+                # views' hypotheses, dozens of them for a broad estimator, would dominate the time)
+                held = m.posteriors > 0
                 masks = silhouettes(
-                    meshes[i], m.poses, cand.T_world_cam, cand.K, cand.width, cand.height, mode_scale
+                    meshes[i], m.poses[held], cand.T_world_cam, cand.K, cand.width, cand.height, mode_scale
                 )
-                sep[c, i] = mode_separation(masks, m.posteriors)
+                sep[c, i] = mode_separation(masks, m.posteriors[held])
         t2 = time.perf_counter()
         seconds["modes"] += t2 - t1
         for i, o in enumerate(objs):
