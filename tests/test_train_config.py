@@ -26,7 +26,11 @@ def test_the_demo_recipe_is_the_measured_cpu_recipe():
     assert cfg.phase1.optimizer == cfg.phase2.optimizer == "adamw"
     ab = load_config(CONFIGS / "demo_random_init.yaml")
     assert ab.network.pretrained is None and ab.phase1 == cfg.phase1 and ab.phase2 == cfg.phase2
-    assert load_detector_config(CONFIGS / "demo_detector.yaml").network.pretrained == "efficientnet-lite0"
+    det = load_detector_config(CONFIGS / "demo_detector.yaml")
+    assert det.network.pretrained == "efficientnet-lite0"
+    stage2 = load_detector_config(CONFIGS / "demo_detector_finetune.yaml")  # trained --init from stage 1
+    assert stage2.network == det.network and stage2.data == det.data
+    assert stage2.optim.lr == det.optim.lr / 2 and stage2.max_steps == 2 * det.max_steps
 
 
 def test_gdrnpps_gpu_recipe_stays_reachable():
