@@ -15,14 +15,15 @@ phase1:
   patience: 0
   checkpoint_every: 50
   log_every: 10
+# Phase 2: 800 steps (200 left the distributions too broad and the validation ADD(-S) still rising).
 phase2:
   optimizer: adamw
   batch_size: 32
-  max_steps: 200
+  max_steps: 800
   optim: {lr: 0.0002, warmup_steps: 20, anneal_point: 0.5}
-  val_every: 50
+  val_every: 100
   patience: 0
-  checkpoint_every: 25
+  checkpoint_every: 50
   log_every: 5
 val_scenes: 3
 val_max_rois: 192

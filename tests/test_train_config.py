@@ -221,11 +221,11 @@ phase1:
 phase2:
   optimizer: adamw
   batch_size: 32
-  max_steps: 200
+  max_steps: 800
   optim: {lr: 0.0002, warmup_steps: 20, anneal_point: 0.5}
-  val_every: 50
+  val_every: 100
   patience: 0
-  checkpoint_every: 25
+  checkpoint_every: 50
   log_every: 5
 val_scenes: 3
 val_max_rois: 192
@@ -234,7 +234,8 @@ threads: 1
 num_model_points: 1000
 channels_last: true
 """
-"""configs/demo_random_init.yaml as it was, a copy of demo.yaml, before it named demo.yaml its base."""
+"""configs/demo_random_init.yaml as it was, a copy of demo.yaml, before it named demo.yaml its base (with
+demo.yaml's phase 2 as it is now: 800 steps)."""
 
 
 def test_demo_random_init_inherits_demo_and_resolves_to_what_it_was(tmp_path):
