@@ -50,8 +50,9 @@ def _check(out: dict, source: str, add: int) -> None:
 @pytest.mark.slow
 def test_bench_next_view_runs_on_simulated_distributions(tmp_path):
     stdout, out = _run(tmp_path, "simulated", add=2, candidates=8)
+    flat = " ".join(stdout.split())  # rich wraps the table titles at the console's width
     for line in ("simulated, view-dependent", "seconds per added view", "target NBV with 1 added views"):
-        assert line in stdout
+        assert line in flat
     assert set(out) == {"simulated"}
     _check(out, "simulated", 2)
 
@@ -59,7 +60,8 @@ def test_bench_next_view_runs_on_simulated_distributions(tmp_path):
 @pytest.mark.slow
 def test_bench_next_view_runs_the_shipped_estimator_on_rendered_views(tmp_path):
     stdout, out = _run(tmp_path, "estimator", add=1, candidates=4)
-    assert "estimator demo, detector demo, RGB-D" in stdout and "estimator: target NBV" in stdout
+    flat = " ".join(stdout.split())  # rich wraps the table titles at the console's width
+    assert "estimator demo, detector demo, RGB-D" in flat and "estimator: target NBV" in flat
     _check(out, "estimator", 1)
     secs = out["estimator"]["seconds"]["nbv"][0]
     assert {"render", "detect", "estimate", "fuse", "choose", "score"} == set(secs)

@@ -398,9 +398,16 @@ def test_flipped_bytes_are_refused_by_the_checksum_and_old_checkpoints_still_loa
     _flip(path, w.numpy().tobytes()[:64])
     with pytest.raises(InputError, match=r"w.pt: checksum: refused: the weights do not match"):
         load_checkpoint(path)
-    # the shipped checkpoints predate checksums: they load unchecked, bit for bit as shipped
+    # a checkpoint written before checksums (no "checksum" entry) loads unchecked, as it was written
+    save_checkpoint(path, {"model": {"w": w}})
+    before = torch.load(path, weights_only=True)
+    before.pop("checksum")
+    torch.save(before, tmp_path / "old.pt")
+    assert torch.equal(load_checkpoint(tmp_path / "old.pt")["model"]["w"], w)
+    # the shipped checkpoints carry theirs, and it holds
     for s in SHIPPED:
-        assert "checksum" not in torch.load(shipped_path(s.kind, s.name), weights_only=True)
+        assert "checksum" in torch.load(shipped_path(s.kind, s.name), weights_only=True)
+        load_checkpoint(shipped_path(s.kind, s.name))
     assert Estimator.from_checkpoint("demo", device="cpu").obj_ids == (1, 2, 3, 4, 5, 6)
 
 
@@ -474,8 +481,14 @@ def test_sigint_exits_130_with_where_it_stopped_and_the_resume_repeats_no_step(
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(TrainingRun, "log", log_then_sigint)
+    # Python's own SIGINT handling, as a terminal gives it: a shell that starts the suite in the
+    # background starts it with SIGINT ignored, and Python then installs no handler of its own
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     args = ["--config", cfg, "--dataset", tiny_train_dataset, "--phase", 1, "--out", out]
-    res = _train(*args)
+    try:
+        res = _train(*args)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert res.exit_code == 130, res.output
     assert (
         f"SIGINT: training stopped at step 3; {out / 'last.pt'} holds step 2: run the same command with "

@@ -53,11 +53,23 @@ def scene_dir(tiny_multiview_dataset):
 
 
 @pytest.fixture(scope="module")
-def setup(scene_dir):
+def full_size_scene_dir(tmp_path_factory):
+    """One scene of the tiny dataset's objects seen by 3 cameras at 640x480, the size the shipped
+    estimator was trained at (at 160x120 its poses are too rough for an unambiguous association)."""
+    from eprogdr.synth import generate_dataset
+    from tests.synth_fixtures import tiny_multiview_config
+
+    config = tiny_multiview_config().replace(n_scenes=1, width=640, height=480)
+    root = generate_dataset(tmp_path_factory.mktemp("live_full") / "data", config, show_progress=False)
+    return root / "test" / "000000"
+
+
+@pytest.fixture(scope="module")
+def setup(full_size_scene_dir):
     # The shipped demo estimator: the tiny dataset's objects are demo objects, and the tiny trained
     # checkpoints give poses too rough (σ ~ 0.1 m) for any association to be unambiguous, so the
     # batch and the live front-ends would differ by tie-breaks, not by their fusion.
-    images = load_image_set(scene_dir)
+    images = load_image_set(full_size_scene_dir)
     models, _ = resolve_models(None, images, [])
     est = Estimator.from_checkpoint("demo", options=EstimatorOptions(num_samples=32), models=models)
     return images, models, _Cached(est)
