@@ -115,7 +115,7 @@ def test_mode_separation_is_zero_along_the_flip_and_positive_across():
     assert mode_separation(across, p) > 0.2
     assert mode_separation(across[:1], np.array([1.0])) == 0.0
     # a mode without posterior weighs nothing (rank_views does not render it)
-    third = silhouettes(mesh, np.eye(4)[None] + 0.0, _camera([3.0, 3.0, 0.5]), far_K, W, H)
+    third = silhouettes(mesh, np.eye(4)[None], _camera([3.0, 3.0, 0.5]), far_K, W, H)
     with_unweighted = np.concatenate([across, third])
     assert mode_separation(with_unweighted, np.array([0.5, 0.5, 0.0])) == mode_separation(across, p)
 
