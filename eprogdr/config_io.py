@@ -155,6 +155,17 @@ MAX_WORKERS = 256
 MAX_THREADS = 4096
 
 
+def check_training_loop(config: Any) -> None:
+    """The loop settings both trainers' configs share: ``optimizer`` (a timm optimizer name),
+    ``batch_size``, ``max_steps``, ``val_every``, ``checkpoint_every``, ``log_every`` and ``patience``."""
+    if not isinstance(config.optimizer, str) or not config.optimizer.strip():
+        raise InputError(f"expected a timm optimizer name, got {config.optimizer!r}", field="optimizer")
+    check_int(config.batch_size, "batch_size", lo=1, hi=MAX_BATCH_SIZE)
+    for name in ("max_steps", "val_every", "checkpoint_every", "log_every"):
+        check_int(getattr(config, name), name, lo=1, hi=MAX_STEPS)
+    check_int(config.patience, "patience", lo=0, hi=MAX_STEPS)
+
+
 def check_val_scenes(value: Any, field: str = "val_scenes") -> None:
     """The scenes held out for validation: an integer >= 1 (training validates on scenes it does not
     train on)."""

@@ -6,7 +6,7 @@ construction; many of them go to one ``.npz`` distribution file (``docs/conventi
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +14,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from eprogdr.atomic_io import atomic_path
+from eprogdr.bop.results import PoseEstimate
 from eprogdr.errors import InputError
 from eprogdr.geometry import rotation_error
 
@@ -159,6 +160,24 @@ class DetectionDistribution:
     def __post_init__(self) -> None:
         object.__setattr__(self, "scene_id", int(self.scene_id))
         object.__setattr__(self, "im_id", int(self.im_id))
+
+
+def mode_estimates(
+    distributions: Sequence[DetectionDistribution], seconds: float | Mapping[int, float]
+) -> list[PoseEstimate]:
+    """Each distribution's mode as a BOP19 row of its own image. seconds: the image's time, one for
+    all or per im_id (0 for an image it does not name)."""
+    return [
+        PoseEstimate(
+            d.scene_id,
+            d.im_id,
+            d.distribution.obj_id,
+            d.distribution.score,
+            d.distribution.mode,
+            float(seconds.get(d.im_id, 0.0)) if isinstance(seconds, Mapping) else float(seconds),
+        )
+        for d in distributions
+    ]
 
 
 def save_distributions(path: str | Path, detections: Sequence[DetectionDistribution]) -> None:

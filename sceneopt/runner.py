@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ObjectModel
 from eprogdr.bop.results import PoseEstimate
-from eprogdr.distribution import DetectionDistribution
+from eprogdr.distribution import DetectionDistribution, mode_estimates
 from eprogdr.errors import InputError
 from sceneopt.inputs.images import ImageSet
 from sceneopt.job.estimate import Progress, depth_spread, detect_images, estimate_images
@@ -61,7 +61,6 @@ from sceneopt.job.outputs import (
     score_pair,
     scores_json,
     scores_table,
-    single_view_estimates,
     write_recording,
     write_run_folder,
 )
@@ -283,7 +282,7 @@ def _run_stages(
     seconds["optimize"] = time.perf_counter() - t0
 
     image_seconds = {i: det_seconds.get(i, 0.0) + est_seconds.get(i, 0.0) for i in image_set.im_ids}
-    single = single_view_estimates(dists, image_seconds)
+    single = mode_estimates(dists, image_seconds)
     fused = fused_estimates(solved, image_seconds)
 
     t0 = time.perf_counter()

@@ -9,6 +9,7 @@ from eprogdr.distribution import (
     DetectionDistribution,
     PoseDistribution,
     load_distributions,
+    mode_estimates,
     save_distributions,
 )
 from eprogdr.errors import InputError
@@ -102,3 +103,15 @@ def test_load_names_file_array_and_detection(tmp_path):
         load_distributions(bad)
     with pytest.raises(InputError, match="not found"):
         load_distributions(tmp_path / "missing.npz")
+
+
+def test_mode_estimates_are_the_modes_with_their_image_times():
+    dets = [DetectionDistribution(3, 1, _dist(seed=0)), DetectionDistribution(3, 2, _dist(seed=1))]
+    rows = mode_estimates(dets, {1: 0.25})
+    assert [(r.scene_id, r.im_id, r.obj_id, r.time) for r in rows] == [
+        (3, 1, dets[0].distribution.obj_id, 0.25),
+        (3, 2, dets[1].distribution.obj_id, 0.0),
+    ]
+    assert all(np.array_equal(r.T_cam_obj, d.distribution.mode) for r, d in zip(rows, dets, strict=True))
+    assert [r.score for r in rows] == [d.distribution.score for d in dets]
+    assert [r.time for r in mode_estimates(dets, 1.5)] == [1.5, 1.5]

@@ -13,9 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from eprogdr.config_io import (
-    MAX_BATCH_SIZE,
     MAX_SEED,
-    MAX_STEPS,
     MAX_THREADS,
     MAX_WORKERS,
     OptimConfig,
@@ -27,6 +25,7 @@ from eprogdr.config_io import (
     check_object_ids,
     check_precision,
     check_split,
+    check_training_loop,
     check_val_scenes,
     config_to_dict,
     read_config,
@@ -161,12 +160,7 @@ class DetectorTrainConfig:
     object_ids: tuple[int, ...] | None = field(default=None)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.optimizer, str) or not self.optimizer.strip():
-            raise InputError(f"expected a timm optimizer name, got {self.optimizer!r}", field="optimizer")
-        check_int(self.batch_size, "batch_size", lo=1, hi=MAX_BATCH_SIZE)
-        for name in ("max_steps", "val_every", "checkpoint_every", "log_every"):
-            check_int(getattr(self, name), name, lo=1, hi=MAX_STEPS)
-        check_int(self.patience, "patience", lo=0, hi=MAX_STEPS)
+        check_training_loop(self)
         check_int(self.val_max_images, "val_max_images", lo=1, hi=10**6)
         check_val_scenes(self.val_scenes)
         check_int(self.num_workers, "num_workers", lo=0, hi=MAX_WORKERS)

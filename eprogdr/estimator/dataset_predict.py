@@ -15,7 +15,7 @@ from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ImageRecord
 from eprogdr.bop.results import PoseEstimate
 from eprogdr.data.roi_dataset import clip_box
-from eprogdr.distribution import DetectionDistribution
+from eprogdr.distribution import DetectionDistribution, mode_estimates
 from eprogdr.errors import InputError
 from eprogdr.estimator.estimator import Estimator
 from eprogdr.geometry import check_intrinsics
@@ -148,17 +148,7 @@ def predict_split(
             seconds[(rec.scene_id, rec.im_id)] = got.seconds
             dists += got.distributions
             invalid += got.invalid
-            estimates += [
-                PoseEstimate(
-                    d.scene_id,
-                    d.im_id,
-                    d.distribution.obj_id,
-                    d.distribution.score,
-                    d.distribution.mode,
-                    got.seconds,
-                )
-                for d in got.distributions
-            ]
+            estimates += mode_estimates(got.distributions, got.seconds)
         if on_image is not None:
             on_image(n + 1, len(records))
     return SplitPrediction(dists, estimates, seconds, invalid)

@@ -17,7 +17,6 @@ from typing import Any, Literal
 from eprogdr.config_io import (
     MAX_BATCH_SIZE,
     MAX_SEED,
-    MAX_STEPS,
     MAX_THREADS,
     MAX_WORKERS,
     OptimConfig,
@@ -29,6 +28,7 @@ from eprogdr.config_io import (
     check_object_ids,
     check_precision,
     check_split,
+    check_training_loop,
     check_val_scenes,
     config_to_dict,
     read_config,
@@ -107,12 +107,7 @@ class PhaseConfig:
     log_every: int = 20
 
     def __post_init__(self) -> None:
-        if not isinstance(self.optimizer, str) or not self.optimizer.strip():
-            raise InputError(f"expected a timm optimizer name, got {self.optimizer!r}", field="optimizer")
-        check_int(self.batch_size, "batch_size", lo=1, hi=MAX_BATCH_SIZE)
-        for name in ("max_steps", "val_every", "checkpoint_every", "log_every"):
-            check_int(getattr(self, name), name, lo=1, hi=MAX_STEPS)
-        check_int(self.patience, "patience", lo=0, hi=MAX_STEPS)
+        check_training_loop(self)
 
 
 @dataclass(frozen=True)

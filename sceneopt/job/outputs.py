@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING, Any
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ObjectModel
 from eprogdr.bop.results import PoseEstimate
-from eprogdr.distribution import DetectionDistribution
 
 if TYPE_CHECKING:
     from eprogdr.metrics.evaluate import EvaluationScores
@@ -31,23 +30,6 @@ SCORED_METRICS = (
     ("AR_MSPD", "ar_mspd"),
     ("ADD(-S) 0.1d", "add_s_01d"),
 )
-
-
-def single_view_estimates(
-    distributions: Sequence[DetectionDistribution], image_seconds: Mapping[int, float]
-) -> list[PoseEstimate]:
-    """Each distribution's mode in its own image, with its image's time (BOP19 rows)."""
-    return [
-        PoseEstimate(
-            d.scene_id,
-            d.im_id,
-            d.distribution.obj_id,
-            d.distribution.score,
-            d.distribution.mode,
-            image_seconds.get(d.im_id, 0.0),
-        )
-        for d in distributions
-    ]
 
 
 def fused_estimates(
