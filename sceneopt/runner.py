@@ -376,6 +376,20 @@ def _camera_priors(images: ImageSet) -> dict:
     }
 
 
+def depth_note(rgb_only: Sequence[DetectionDistribution], n_detections: int) -> str | None:
+    """The warning for detections estimated without depth whose depths along the ray are broad (their
+    median 90 % interval wider than ``DEPTH_SPREAD_WARNING`` times their median depth), or None."""
+    spread = depth_spread(rgb_only)
+    if spread is None or spread[0] <= DEPTH_SPREAD_WARNING * spread[1]:
+        return None
+    return (
+        f"no depth for {len(rgb_only)} of {n_detections} detections: from one RGB image the estimator "
+        f"places an object along its viewing ray only within a median {spread[0]:.2f} m (90 % of the "
+        f"pose samples) at a median depth of {spread[1]:.2f} m, so positions rest on the views' "
+        "triangulation; give depth images (cameras.json 'depth') for metric positions (docs/run.md)"
+    )
+
+
 def _notes(
     inputs: RunInputs,
     options: RunOptions,
@@ -392,14 +406,9 @@ def _notes(
         notes.append("no detection gave a pose distribution: the scene is empty")
     recs = inputs.images.records
     rgb_only = [d for d in dists if not (options.use_depth and recs[d.im_id].depth_path is not None)]
-    spread = depth_spread(rgb_only)
-    if spread is not None and spread[0] > DEPTH_SPREAD_WARNING * spread[1]:
-        notes.append(
-            f"no depth for {len(rgb_only)} of {len(dists)} detections: from one RGB image the estimator "
-            f"places an object along its viewing ray only within a median {spread[0]:.2f} m (90 % of the "
-            f"pose samples) at a median depth of {spread[1]:.2f} m, so positions rest on the views' "
-            "triangulation; give depth images (cameras.json 'depth') for metric positions (docs/run.md)"
-        )
+    note = depth_note(rgb_only, len(dists))
+    if note is not None:
+        notes.append(note)
     for s in solved:
         n_fused, n_unfused = s.report.fused, len(s.report.unfused)
         if n_unfused >= 3 and n_unfused > n_fused:

@@ -1,7 +1,11 @@
 """The hostile-input list (image folders, datasets, commands), kept so that it stays fixed.
 
 Each case is something a hostile but realistic user does; each checks the outcome and, for a
-refusal, the message (one line, naming the file, field or argument). ``CASES`` counts them.
+refusal, the message (one line, naming the file, field or argument). The cases of one module live
+beside its other tests: hostile JSON, numbers and image files in ``test_hostile_json.py``; training
+configs, checkpoints, signals and full disks in ``test_hostile_training.py`` and ``test_train_config.py``;
+concurrent writers in ``test_locks.py``; stale resumes in ``test_sceneopt_run.py``; intrinsics and depth
+units in ``test_sceneopt_inputs.py`` and ``test_estimator.py``.
 """
 
 from __future__ import annotations

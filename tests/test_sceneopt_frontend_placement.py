@@ -131,7 +131,7 @@ def test_broad_distributions_cannot_vote_for_a_relative_camera_pose():
     syms, corners = s.problem.symmetries, s.problem.corners
     sig = np.array([0.4]), np.array([0.4])
     assert match_gates(*sig, RansacOptions(max_gate=np.inf))[0] == pytest.approx(2.5 * math.sqrt(2) * 0.4)
-    assert match_gates(*sig, RansacOptions())[0] == pytest.approx(0.03)
+    assert match_gates(*sig, RansacOptions())[0] == pytest.approx(RansacOptions().max_gate)
     uncapped = ransac_pair(a, b, syms, corners, RansacOptions(max_gate=np.inf))
     assert uncapped is not None and uncapped.n_inliers == 4  # every wrong detection "agrees"
     assert ransac_pair(a, b, syms, corners, RansacOptions()) is None
@@ -150,4 +150,4 @@ def test_broad_distributions_cannot_vote_for_a_relative_camera_pose():
 def test_max_gate_is_checked():
     with pytest.raises(InputError, match="max_gate"):
         RansacOptions(max_gate=0.01)
-    assert PipelineOptions().ransac.max_gate == 0.03
+    assert PipelineOptions().ransac.max_gate == 0.05

@@ -423,6 +423,18 @@ def test_depth_spread_is_the_weighted_90_percent_interval():
     assert depth_spread([_along_the_ray(np.linspace(0.5, 4.5, 101), w)])[0] < 0.1
 
 
+def test_the_depth_note_is_given_exactly_when_the_depths_are_broad():
+    from sceneopt.job.estimate import depth_spread
+    from sceneopt.runner import depth_note
+
+    broad = _along_the_ray(np.linspace(0.5, 4.5, 101))  # 90 % within about 3.6 m, the mode at 0.7 m
+    note = depth_note([broad, broad], 3)
+    assert note is not None and note.startswith("no depth for 2 of 3 detections")
+    assert f"{depth_spread([broad])[0]:.2f} m" in note and "0.70 m" in note
+    assert depth_note([_along_the_ray(np.linspace(0.69, 0.71, 101))], 1) is None
+    assert depth_note([], 4) is None
+
+
 def test_a_run_without_depth_says_how_broad_its_depths_are(scene_dir, ckpt, tmp_path):
     # Photos without depth gave garbage in silence: the run says when its depths are that broad.
     from sceneopt.job.estimate import depth_spread

@@ -51,10 +51,14 @@ class RansacOptions:
     combined RMS corner uncertainty of its two components (0 disables), but never beyond max_gate
     (metres). Why the cap: a relative camera pose voted for by matches that agree only to within D
     is itself known only to within about D, and every fused pose it places moves by as much; with
-    broad distributions (RGB only: RMS corner σ ~0.4 m) an uncapped gate is wider than the scene,
-    so any three detections "agree" and wrong cameras get linked. 0.03 m is the world-frame
-    agreement threshold that ``initialize_unknown_cameras`` uses after chaining (1.5 x 0.02 m): a
-    match is an inlier only when it would also agree there. min_inliers: per view pair
+    broad distributions (RGB only: RMS corner σ of decimetres) an uncapped gate is wider than the
+    scene, so any three detections "agree" and wrong cameras get linked. 0.05 m is measured
+    (``bench/pipeline.py`` on a tuning split, seed 4242, the shipped demo models, unknown cameras,
+    sum of the fused-minus-single AR over GT/detector boxes x RGB/RGB-D): cap 0.03 m +0.30, 0.04 m
+    +0.45, 0.05 m +0.48, 0.06 m +0.44. Below it, correct matches of RGB-only detections (whose
+    depths along the ray are off by centimetres) fail the gate and their views stay unplaced; above
+    it, wrong links start to win. ``unplaced_views`` re-tests every placed camera against the same
+    gate after the solve, and a view it rejects keeps its single-view rows. min_inliers: per view pair
     (3, CosyPose); min_inliers_with_prior: when both views have a camera prior. max_hypotheses per view pair;
     n_exact: hypotheses re-scored with the exact one-to-one matching; seed: for the subset.
     max_neighbours: views each view is matched with (its best-sharing ones, see ``select_pairs``);
@@ -62,7 +66,7 @@ class RansacOptions:
 
     threshold: float = 0.02
     gate_sigmas: float = 2.5
-    max_gate: float = 0.03
+    max_gate: float = 0.05
     min_inliers: int = 3
     min_inliers_with_prior: int = 1
     max_hypotheses: int = 30000
