@@ -3,6 +3,7 @@ the calibration of the phase-2 distributions, training and inference speed. One 
 
     .venv/bin/python bench/estimator.py --dataset HELDOUT --phase1 RUN1/best.pt --phase2 RUN2/best.pt|demo
                                         [--split test] [--num-samples 512] [--threads 2] [--json OUT]
+                                        [--temperature 1.0]
 
 - Boxes: ground truth (each instance with visib_fract >= 0.1, amodal box clipped to the image), so the
   scores measure the pose estimator alone. Scores: ``eprogdr.metrics.evaluate`` (BOP19 AR, AR_VSD/MSSD/
@@ -18,6 +19,10 @@ the calibration of the phase-2 distributions, training and inference speed. One 
   (t_z <= 0) and at more than 3 m, the median distance of the heaviest sample from the mode, and the
   share of detections whose weighted median depth lies within the samples' own depth spread (weighted
   standard deviation) of the mode's depth.
+- Rotations (RGB only and RGB-D), medians over detections, up to symmetry: the mode's error against
+  the median error its Laplace covariance predicts and the samples' weighted median angle from the
+  mode, and the share of right modes inside the 90 % ellipsoid: whether the core or the samples are
+  off when the confidence is. ``--temperature`` runs phase 2 at another ``EstimatorOptions.temperature``.
 - Speed: training images/s per phase (recorded in each checkpoint); inference ms per RoI of
   ``Estimator.predict`` (crops, network, initial pose, LM, ``--num-samples`` AMIS samples), image loading
   excluded, at ``--threads`` torch threads.
@@ -54,6 +59,7 @@ TARGET_ECE = 0.10
 TARGET_ELLIPSOID_90 = (0.75, 0.98)
 TARGET_MS_PER_ROI = 30.0
 ECE_BINS = 10
+MAXWELL_MEDIAN = 1.5382
 
 
 def _closest_symmetric(T_ref: np.ndarray, T_gt: np.ndarray, syms: np.ndarray) -> np.ndarray:
@@ -72,10 +78,19 @@ def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins
     return err
 
 
+def _rotation_deg(R_a: np.ndarray, R_b: np.ndarray, syms: np.ndarray) -> np.ndarray:
+    """Angle (degrees) from R_a (3, 3) to each R_b (M, 3, 3) up to the symmetries (S, 4, 4) -> (M,)."""
+    cos = (np.einsum("ij,mik,skj->ms", R_a, R_b, syms[:, :3, :3]) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))
+
+
 def _depth_and_confidence(dist, T_gt, pts, syms, diameter) -> dict:
-    """Per detection: the mode's own confidence and correctness, and where its weight lies in depth."""
+    """Per detection: the mode's own confidence and correctness, where its weight lies in depth, and the
+    rotation error against the spread of the Laplace core and of the samples."""
     w, z = np.exp(dist.log_weights), dist.samples[:, 2, 3]
     near = mssd(dist.samples, dist.mode, pts, syms) < 0.1 * diameter
+    dev = _rotation_deg(dist.mode[:3, :3], dist.samples[:, :3, :3], syms)
+    order_dev = np.argsort(dev)
     order = np.argsort(z)
     z_med = z[order][np.searchsorted(np.cumsum(w[order]), 0.5)]
     spread = float(np.sqrt(np.sum(w * (z - np.sum(w * z)) ** 2)))
@@ -87,6 +102,10 @@ def _depth_and_confidence(dist, T_gt, pts, syms, diameter) -> dict:
         "w_far": float(np.sum(w[z > 3.0])),
         "heavy_dist": float(np.linalg.norm(heavy[:3, 3] - dist.mode[:3, 3])),
         "median_agrees": bool(abs(z_med - dist.mode[2, 3]) <= spread),
+        "rot_error": float(_rotation_deg(dist.mode[:3, :3], T_gt[None, :3, :3], syms)[0]),
+        # the median angle of an isotropic Gaussian rotation of σ per axis is 1.538 σ (Maxwell)
+        "rot_core": float(MAXWELL_MEDIAN * np.degrees(np.sqrt(np.trace(dist.covariance[:3, :3]) / 3.0))),
+        "rot_samples": float(dev[order_dev][np.searchsorted(np.cumsum(w[order_dev]), 0.5)]),
     }
 
 
@@ -102,6 +121,10 @@ def _summary(rows: list[dict]) -> dict:
         "w_far": float(np.mean([r["w_far"] for r in rows])) if rows else float("nan"),
         "heavy_dist_median": float(np.median([r["heavy_dist"] for r in rows])) if rows else float("nan"),
         "median_agrees": float(np.mean([r["median_agrees"] for r in rows])) if rows else float("nan"),
+        **{f"{k}_median": float(np.median([r[k] for r in rows])) if rows else float("nan")
+           for k in ("rot_error", "rot_core", "rot_samples")},
+        "ellipsoid_90_right": float(np.mean([r["ell"] <= chi2.ppf(0.9, 6) for r in rows if r["right"]]))
+        if any(r["right"] for r in rows) else float("nan"),
     }
 
 
@@ -119,7 +142,8 @@ def run(args) -> dict:
     p2d = []
     opts = EstimatorOptions(num_samples=args.num_samples)
     est1 = Estimator.from_checkpoint(args.phase1, device="cpu", options=opts, models=models)
-    est2 = Estimator.from_checkpoint(args.phase2, device="cpu", options=opts, models=models)
+    opts2 = EstimatorOptions(num_samples=args.num_samples, temperature=args.temperature)
+    est2 = Estimator.from_checkpoint(args.phase2, device="cpu", options=opts2, models=models)
     for est in (est1, est2):
         est.check_models(models, ds.models_dir)
     p1, p2 = [], []
@@ -162,8 +186,14 @@ def run(args) -> dict:
                 if dist is None:
                     continue
                 o = gts[i].obj_id
-                depth_rows[name].append(_depth_and_confidence(
-                    dist, gts[i].T_cam_obj, conf_pts[o], conf_syms[o], models[o].diameter))
+                row = _depth_and_confidence(dist, gts[i].T_cam_obj, conf_pts[o], conf_syms[o],
+                                            models[o].diameter)
+                Tg = _closest_symmetric(dist.mode, gts[i].T_cam_obj, syms[o])
+                xi = se3_log(invert_pose(dist.mode) @ Tg)
+                row["ell"] = float(xi @ np.linalg.solve(dist.covariance, xi))
+                err_fn = adi if len(syms[o]) > 1 else add
+                row["right"] = float(err_fn(dist.mode, Tg, eval_pts[o])) < 0.1 * models[o].diameter
+                depth_rows[name].append(row)
         if keep:
             out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])
             hdr.extend(hdr_levels([dists[i] for i in keep], np.stack(T_true), out2.x3d, out2.x2d, out2.w2d,
@@ -193,7 +223,7 @@ def run(args) -> dict:
         "ms_per_roi": 1000.0 * seconds / max(n_rois, 1), "rois": n_rois, "threads": args.threads,
     }
     return {"phase1": s1, "phase2": s2, "phase2_rgbd": s2d, "calibration": calib, "speed": speed,
-            "depth": {k: _summary(v) for k, v in depth_rows.items()}}
+            "depth": {k: _summary(v) for k, v in depth_rows.items()}, "temperature": args.temperature}
 
 
 def _row(r) -> dict:
@@ -238,6 +268,18 @@ def report(res: dict, console: Console) -> dict:
                        f"{d['accuracy']:.3f}", f"{d['w_behind']:.4f}", f"{d['w_far']:.4f}",
                        f"{d['heavy_dist_median']:.3f}", f"{d['median_agrees']:.3f}")
     console.print(t4)
+    t5 = Table(title="phase-2 rotations: the Laplace core against the samples "
+               f"(temperature {res['temperature']})")
+    t5.caption = ("medians over detections, degrees, up to symmetry: the mode's error; the median error the "
+                  "Laplace covariance predicts (1.538 σ per axis); the samples' weighted median angle from "
+                  "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d) inside it")
+    for col in ("input", "mode error", "core predicts", "samples", "90% ellipsoid"):
+        t5.add_column(col, justify="right")
+    for name, d in (("RGB", dep["rgb"]), ("RGB-D", dep["rgbd"])):
+        if d["n"]:
+            t5.add_row(name, f"{d['rot_error_median']:.1f}", f"{d['rot_core_median']:.1f}",
+                       f"{d['rot_samples_median']:.1f}", f"{d['ellipsoid_90_right']:.3f}")
+    console.print(t5)
     o1, o2 = s1.overall, s2.overall
     mm = (o2.ar_mssd + o2.ar_mspd) / 2
     checks = [
@@ -266,7 +308,8 @@ def report(res: dict, console: Console) -> dict:
     return {"phase1": [_row(r) for r in (*s1.per_object, s1.overall)],
             "phase2": [_row(r) for r in (*s2.per_object, s2.overall)],
             "phase2_rgbd": None if s2d is None else [_row(r) for r in (*s2d.per_object, s2d.overall)],
-            "calibration": c, "depth": dep, "speed": sp, "checks": {n: bool(ok) for n, ok, _ in checks}}
+            "calibration": c, "depth": dep, "speed": sp, "temperature": res["temperature"],
+            "checks": {n: bool(ok) for n, ok, _ in checks}}
 
 
 def main() -> None:
@@ -277,6 +320,8 @@ def main() -> None:
     p.add_argument("--phase2", required=True, help="phase-2 checkpoint, or 'demo'")
     p.add_argument("--num-samples", type=int, default=512)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--temperature", type=float, default=1.0,
+                   help="phase 2's EstimatorOptions.temperature (1: the trained distribution)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = p.parse_args()
     console = Console()

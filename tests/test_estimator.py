@@ -419,3 +419,25 @@ def test_a_device_that_exists_is_taken():
         assert resolve_device("cuda").type == "cuda"
         with pytest.raises(InputError, match="CUDA GPU"):
             resolve_device(f"cuda:{torch.cuda.device_count()}")
+
+
+def test_the_temperature_scales_the_covariance_and_keeps_the_mode(dataset):
+    # exp(-cost / T): the Laplace covariance is T times the trained one; without depth the mode is the
+    # same pose (the Huber threshold scales with the weights, so the cost is exactly divided by T). The
+    # demo network: the tiny one's weights are so small that the solver's damping (eps I) shows.
+    rec, img, dets = _image(dataset)
+
+    def predict(t):
+        opts = EstimatorOptions(num_samples=32, temperature=t)
+        est = Estimator.from_checkpoint(DEMO, device="cpu", options=opts)
+        return est.predict(img, rec.camera.K, dets)
+
+    one, half = predict(1.0), predict(0.5)
+    pairs = [(a, b) for a, b in zip(one, half, strict=True) if a is not None and b is not None]
+    assert pairs
+    for a, b in pairs:
+        np.testing.assert_allclose(b.mode, a.mode, atol=1e-5)
+        np.testing.assert_allclose(b.covariance, 0.5 * a.covariance, rtol=1e-3)
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(InputError, match="temperature"):
+            EstimatorOptions(temperature=bad)

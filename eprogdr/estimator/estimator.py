@@ -17,8 +17,9 @@ it in place of the simulator. Device-agnostic: the network and the PnP run on ``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -66,6 +67,12 @@ class EstimatorOptions:
     depth_sigma_min: metres, the least standard deviation of a refined depth (sensor noise and the
     depth of the surface the mesh and the sensor disagree on).
     max_batch: RoIs per network forward. seed: AMIS generator seed (results are reproducible).
+    temperature: the distribution is ∝ exp(−cost / temperature) (temperature scaling, Guo et al., ICML
+    2017): 1 is the distribution EPro-PnP's KL loss trained; below 1 sharpens it, above 1 broadens it.
+    Without depth the mode is unchanged and the Laplace covariance scales by it (up to the solver's
+    damping εI, negligible against a trained network's weights); with depth the image
+    term is weighed against the depth term by it. ``bench/estimator.py --temperature`` measures what it
+    does to the mode's confidence (ECE) and to the ellipsoids (``docs/model_card_estimator.md``).
     on_invalid: a detection whose correspondences give no valid pose (e.g. every point behind the camera)
     gets ``None`` in its place (``"none"``) or raises an ``InputError`` naming it (``"raise"``).
     """
@@ -78,6 +85,7 @@ class EstimatorOptions:
     depth_sigma_min: float = 0.005
     max_batch: int = 64
     seed: int = 0
+    temperature: float = 1.0
     on_invalid: Literal["none", "raise"] = "none"
 
     def __post_init__(self) -> None:
@@ -93,6 +101,12 @@ class EstimatorOptions:
             )
         if not self.depth_sigma_min > 0:
             raise InputError(f"expected a number > 0, got {self.depth_sigma_min!r}", field="depth_sigma_min")
+        if isinstance(self.temperature, bool) or not (
+            isinstance(self.temperature, int | float) and 1e-3 <= self.temperature <= 1e3
+        ):
+            raise InputError(
+                f"expected a number in [0.001, 1000], got {self.temperature!r}", field="temperature"
+            )
         if self.on_invalid not in ("none", "raise"):
             raise InputError(f"expected 'none' or 'raise', got {self.on_invalid!r}", field="on_invalid")
 
@@ -274,7 +288,8 @@ class Estimator:
 
     @torch.no_grad()
     def forward(self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection]):
-        """Network outputs and crops for the detections of one image (validated)."""
+        """Network outputs and crops for the detections of one image (validated); ``w2d`` carries the
+        temperature (``EstimatorOptions.temperature``), so every density computed from it agrees."""
         H, W = image.shape[:2]
         self.check_detections(detections, (W, H))
         crops, items = [], []
@@ -291,6 +306,10 @@ class Estimator:
         )
         keys = ("roi_img", "class_index", "coord2d", "x2d", "center", "box_wh", "zoom", "scale", "K")
         out = self.model(**{k: batch[k] for k in keys})
+        if self.options.temperature != 1.0:
+            # The cost is quadratic in w2d and EPro-PnP's Huber threshold is proportional to it, so
+            # w2d / √T divides the whole cost by T: exactly exp(−cost / T), the mode unchanged.
+            out = replace(out, w2d=out.w2d / math.sqrt(self.options.temperature))
         return out, batch, crops
 
     def predict(
