@@ -5,7 +5,9 @@ FOLDER is a plain image folder with ``cameras.json`` (``docs/images.md``) or a B
 ``--poll`` seconds it is listed again (``cameras.json`` re-read) and each new image whose entry exists
 is added once, when its file has stopped changing; an image without its entry yet waits. It stops after
 ``--timeout`` seconds without a new image, or on Ctrl-C (exit 130). ``DIR/scene.rrd`` holds the scene
-after every added view (``view`` timeline) and is valid at any moment. ``docs/live.md``.
+after every added view (``view`` timeline) and is valid at any moment. After every added view DIR also
+holds the scene as ``sceneopt next-view`` reads a run folder (``write_next_view_inputs``), so the next
+best view can be asked for between two pictures. ``docs/live.md``.
 """
 
 from __future__ import annotations
@@ -194,10 +196,12 @@ def live_command(
         recording = LiveRecording(out / RRD_NAME, models=model_map, connect=connect, spawn=spawn)
         for n in notes + recording.notes:
             typer.echo(f"note: {n}")
+        said = len(recording.notes)
         scene = None
         source = _replay(images) if replay else None
         follower = None if replay else FolderFollower(folder, settle=min(0.5, poll))
         last_new = time.monotonic()
+        names: dict[int, str] = {}
         try:
             while True:
                 if source is not None:
@@ -217,6 +221,9 @@ def live_command(
                             mode = "known" if rec.camera.T_world_cam is not None else "unknown"
                         scene = LiveScene(model_map, est, det, cameras=mode, method=method)
                     scene = _add(scene, recording, view_id, name, rec, gt_boxes, model_map)
+                    if scene.reports and scene.reports[-1].view_id == view_id and scene.reports[-1].added:
+                        names[view_id] = name
+                        write_next_view_inputs(out, scene, folder, models, names)
                 if replay or (time.monotonic() - last_new >= timeout):
                     break
                 time.sleep(poll)
@@ -226,11 +233,50 @@ def live_command(
             raise interrupted_exit(err) from None
         finally:
             recording.close()
+            for n in recording.notes[said:]:  # what the run met later (a viewer gone, a step not logged)
+                typer.echo(f"note: {n}")
         if scene is None:
             typer.echo(f"no image was added (nothing new in {folder} for {timeout:g} s)")
             return
         _print_objects(scene)
         typer.echo(f"recording: {out / RRD_NAME} ({recording.steps} steps on the 'view' timeline)")
+
+
+def fused_image_set(folder: Path, view_ids: dict[str, int]) -> ImageSet:
+    """The images of a followed plain folder that a live run fused (file name -> view id), each read as
+    the run read it: the folder may hold images it skipped (a corrupt file) or not yet added."""
+    path = folder / CAMERAS_JSON
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise InputError(f"cannot read ({err})", path=path) from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("images"), dict):
+        raise InputError("expected an object with 'images'", path=path, field="images")
+    missing = sorted(n for n in view_ids if n not in doc["images"] or not (folder / n).is_file())
+    if missing:
+        raise InputError(f"the live run's images {missing[:3]} are no longer in the folder", path=path)
+    records = {v: dataclasses.replace(_one_plain_image(folder, n, doc), im_id=v) for n, v in view_ids.items()}
+    return ImageSet(root=folder, kind="folder", scene_id=0, records=records,
+                    names={v: n for n, v in view_ids.items()})
+
+
+def write_next_view_inputs(out: Path, scene, folder: Path, models: str | None, names: dict[int, str]) -> None:
+    """DIR/scene.json, distributions.npz (the fused detections, in the live problem's index order) and
+    run_inputs.json (the folder, the models, and which file each view id is: a followed folder numbers
+    its views in the order they arrive, not by name), each written atomically."""
+    from eprogdr.atomic_io import atomic_write_text
+    from eprogdr.distribution import save_distributions
+    from sceneopt.outputs.export import save_scene_json
+
+    save_distributions(out / "distributions.npz", scene.distributions)
+    save_scene_json(out / "scene.json", [scene.estimate])
+    where = {
+        "images": str(folder.resolve()),
+        "models": models,
+        "cameras": scene.cameras,
+        "views": [{"view_id": v.view_id, "name": names[v.view_id]} for v in scene.views],
+    }
+    atomic_write_text(out / "run_inputs.json", json.dumps(where, indent=1) + "\n")
 
 
 def _add(scene, recording, view_id, name, rec: ImageRecord, gt_boxes, model_map):
@@ -266,4 +312,4 @@ def _add(scene, recording, view_id, name, rec: ImageRecord, gt_boxes, model_map)
     return scene
 
 
-__all__ = ["FolderFollower", "live_command"]
+__all__ = ["FolderFollower", "fused_image_set", "live_command", "write_next_view_inputs"]

@@ -1,7 +1,8 @@
 """``sceneopt next-view SCENE_DIR``: rank candidate cameras by the information a picture from there
 is expected to add (``sceneopt.nbv``, ``docs/next_view.md``).
 
-SCENE_DIR is a run folder of ``sceneopt run`` (``scene.json``, ``distributions.npz``). The problem's
+SCENE_DIR is a run folder of ``sceneopt run`` or the output folder of ``sceneopt live`` (``scene.json``,
+``distributions.npz``, ``run_inputs.json``). The problem's
 views (K, image size) and detections (mixture components) are rebuilt from ``distributions.npz``
 and the run's images (``--images``, or ``run_inputs.json`` in SCENE_DIR: ``{"images": ..., "models":
 ...}``) with ``sceneopt.frontend.problems.build_problems``, as the run built them. Registered by the
@@ -30,10 +31,13 @@ RUN_INPUTS = "run_inputs.json"
 _out = Console()
 
 
-def _run_inputs(scene_dir: Path, images: Path | None, models: str | None) -> tuple[Path, str | None]:
-    """The images folder and models of the run: the options, else SCENE_DIR/run_inputs.json."""
+def _run_inputs(
+    scene_dir: Path, images: Path | None, models: str | None
+) -> tuple[Path, str | None, dict[str, int] | None]:
+    """The images folder and models of the run: the options, else SCENE_DIR/run_inputs.json; and, for
+    a folder ``sceneopt live`` wrote, file name -> view id (None: the folder's own image ids)."""
     if images is not None:
-        return images, models
+        return images, models, None
     path = scene_dir / RUN_INPUTS
     if not path.is_file():
         raise InputError(
@@ -50,7 +54,33 @@ def _run_inputs(scene_dir: Path, images: Path | None, models: str | None) -> tup
         raise InputError("expected an object with a string 'images'", path=path, field="images")
     root = Path(doc["images"])
     root = root if root.is_absolute() else scene_dir / root
-    return root, models if models is not None else doc.get("models")
+    views = doc.get("views")
+    view_ids = None
+    if views is not None:
+        ok = isinstance(views, list) and all(
+            isinstance(v, dict) and isinstance(v.get("name"), str) and type(v.get("view_id")) is int
+            for v in views
+        )
+        if not ok:
+            raise InputError("expected a list of {view_id: int, name: str}", path=path, field="views")
+        view_ids = {v["name"]: v["view_id"] for v in views}
+    return root, models if models is not None else doc.get("models"), view_ids
+
+
+def _renumbered(image_set, view_ids: dict[str, int], path: Path):
+    """The images that a live run fused, under the view ids it gave them."""
+    import dataclasses
+
+    by_name = {name: im for im, name in image_set.names.items()}
+    missing = sorted(set(view_ids) - set(by_name))
+    if missing:
+        raise InputError(f"the live run's images {missing[:3]} are not in {image_set.root}", path=path)
+    records = {v: dataclasses.replace(image_set.records[by_name[n]], im_id=v) for n, v in view_ids.items()}
+    covs = {v: image_set.camera_covariances[by_name[n]] for n, v in view_ids.items()
+            if by_name[n] in image_set.camera_covariances}
+    return dataclasses.replace(
+        image_set, records=records, names={v: n for n, v in view_ids.items()}, camera_covariances=covs
+    )
 
 
 def load_run(
@@ -58,8 +88,9 @@ def load_run(
 ):
     """(estimate, problem, models) of one scene of a run folder (see the module docstring)."""
     from eprogdr.distribution import load_distributions
+    from sceneopt.cli_live import fused_image_set
     from sceneopt.frontend.problems import build_problems
-    from sceneopt.inputs.images import load_image_set
+    from sceneopt.inputs.images import SCENE_CAMERA_JSON, load_image_set
     from sceneopt.job.inputs import resolve_models
     from sceneopt.outputs.export import load_scene_json
 
@@ -68,7 +99,9 @@ def load_run(
         raise InputError("not a folder (expected a run folder of sceneopt run)", path=scene_dir)
     for name in ("scene.json", "distributions.npz"):
         if not (scene_dir / name).is_file():
-            raise InputError(f"missing {name}: not a finished run folder of sceneopt run", path=scene_dir)
+            raise InputError(
+                f"missing {name}: not a finished run folder of sceneopt run or sceneopt live", path=scene_dir
+            )
     estimates = load_scene_json(scene_dir / "scene.json")
     if not estimates:
         raise InputError("holds no scene", path=scene_dir / "scene.json")
@@ -79,8 +112,13 @@ def load_run(
             f"no scene {sid}; the run has {sorted(by_id)}", path=scene_dir / "scene.json", field="--scene"
         )
     estimate = by_id[sid]
-    image_root, model_src = _run_inputs(scene_dir, images, models)
-    image_set = load_image_set(image_root, decode=False)
+    image_root, model_src, view_ids = _run_inputs(scene_dir, images, models)
+    if view_ids is not None and not (image_root / SCENE_CAMERA_JSON).is_file():
+        image_set = fused_image_set(image_root, view_ids)  # a followed folder, as sceneopt live read it
+    else:
+        image_set = load_image_set(image_root, decode=False)
+        if view_ids is not None:
+            image_set = _renumbered(image_set, view_ids, scene_dir / RUN_INPUTS)
     model_map, _ = resolve_models(model_src, image_set)
     dists = [d for d in load_distributions(scene_dir / "distributions.npz") if d.scene_id == sid]
     if not dists:

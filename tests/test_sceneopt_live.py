@@ -19,7 +19,7 @@ from eprogdr.bop.images import read_depth, read_rgb
 from eprogdr.errors import InputError
 from eprogdr.estimator import Estimator, EstimatorOptions
 from eprogdr.estimator.dataset_predict import ground_truth_detections
-from eprogdr.geometry import invert_pose
+from eprogdr.geometry import invert_pose, so3_log
 from sceneopt.cli_live import live_command
 from sceneopt.inputs.images import load_image_set
 from sceneopt.job.inputs import resolve_models
@@ -138,6 +138,13 @@ def test_live_after_the_last_view_agrees_with_the_batch_solve_known_cameras(setu
         sigma = np.sqrt(np.clip(np.diag(R @ b.covariance[3:, 3:] @ R.T), 0, None))
         err = np.abs(a.T_world_obj[:3, 3] - b.T_world_obj[:3, 3])
         assert np.all(err <= 3 * sigma + 1e-3), (a.obj_id, err, sigma)
+        # Rotation within 3σ of the batch covariance's ω block (body frame), up to the object's
+        # symmetries (the two solvers may settle on different members), plus 1 mrad.
+        syms = live.symmetries[a.obj_id]
+        omegas = [so3_log(b.T_world_obj[:3, :3].T @ a.T_world_obj[:3, :3] @ S[:3, :3]) for S in syms]
+        omega = np.abs(min(omegas, key=np.linalg.norm))
+        sigma_rot = np.sqrt(np.clip(np.diag(b.covariance[:3, :3]), 0, None))
+        assert np.all(omega <= 3 * sigma_rot + 1e-3), (a.obj_id, omega, sigma_rot)
     assert [v.view_id for v in live.views] == images.im_ids and len(live.problem.views) == len(images.im_ids)
 
 
@@ -270,6 +277,79 @@ def test_cli_replays_a_scene_folder(scene_dir, tmp_path):
         assert f"view {im} (" in r.output
     assert "objects" in r.output and (out / "scene.rrd").is_file()
     RrdReader(out / "scene.rrd").store()
+    _next_view_between_pictures(out, tmp_path)
+
+
+def _next_view_between_pictures(out, tmp_path):
+    """`sceneopt next-view` on the folder `sceneopt live` writes: two ranked rows and the recording."""
+    from sceneopt.cli import app as sceneopt_app
+
+    rrd = tmp_path / "next.rrd"
+    args = ["next-view", str(out), "--k", "2", "--n-candidates", "8", "--rrd", str(rrd)]
+    r = runner.invoke(sceneopt_app, args)
+    assert r.exit_code == 0, r.output
+    cells = [line.split("│")[1].strip() for line in r.output.splitlines() if line.startswith("│")]
+    assert [c for c in cells if c.isdigit()] == ["1", "2"], r.output
+    assert rrd.is_file()
+
+
+def test_cli_connect_to_no_viewer_says_so_and_still_writes_the_recording(scene_dir, tmp_path, monkeypatch):
+    import sceneopt.live.recording as recording
+
+    # Whatever listens on this machine, the command is told that no viewer is there.
+    monkeypatch.setattr(recording, "viewer_reachable", lambda *a, **k: False)
+    out = tmp_path / "out"
+    args = ["live", str(scene_dir), "--out", str(out), "--estimator", "demo", "--models", "demo"]
+    r = runner.invoke(app, [*args, "--gt-boxes", "--replay", "--samples", "32", "--connect"])
+    assert r.exit_code == 0, r.output
+    assert "note: no rerun viewer at 127.0.0.1:9876" in " ".join(r.output.split())
+    assert (out / "scene.rrd").is_file()
+    RrdReader(out / "scene.rrd").store()
+
+
+def _copy_views_then_entries(src, folder, names, entries, extra=None):
+    """Copy src's images into folder as names (each image first, then its cameras.json entry); extra:
+    {position: (file name, bytes)} files written, with an entry, before the image at that position."""
+    for k, (im, name) in enumerate(zip(src.im_ids, names, strict=False)):
+        if extra and k in extra:
+            bad, data = extra[k]
+            (folder / bad).write_bytes(data)
+            rec0 = src.records[src.im_ids[0]]
+            entries[bad] = {"K": rec0.camera.K.tolist(), "T_world_cam": rec0.camera.T_world_cam.tolist()}
+        rec = src.records[im]
+        shutil.copy(rec.rgb_path, folder / name)
+        time.sleep(0.3)  # the image first, its entry after: it must wait for the entry
+        entries[name] = {"K": rec.camera.K.tolist(), "T_world_cam": rec.camera.T_world_cam.tolist()}
+        tmp = folder / "cameras.json.tmp"
+        tmp.write_text(json.dumps({"images": entries}))
+        tmp.replace(folder / "cameras.json")
+        time.sleep(0.5)
+
+
+def test_cli_a_corrupt_image_arriving_mid_run_is_reported_and_skipped(scene_dir, tmp_path):
+    src = load_image_set(scene_dir)
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    names = [f"{im:06d}.png" for im in src.im_ids]
+    # Between the first and the second view, a file that is no image (a transfer cut short).
+    extra = {1: ("000000_cut.png", b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)}
+    t = threading.Thread(target=_copy_views_then_entries, args=(src, folder, names, {}, extra))
+    t.start()
+    out = tmp_path / "out"
+    args = ["live", str(folder), "--out", str(out), "--models", "demo", "--estimator", "demo"]
+    args += ["--detector", "demo", "--cameras", "known", "--poll", "0.2", "--timeout", "3", "--samples", "32"]
+    r = runner.invoke(app, args)
+    t.join()
+    assert r.exit_code == 0, r.output
+    flat = " ".join(r.output.split())
+    assert "(000000_cut.png): skipped:" in flat, r.output
+    fused = [line for line in r.output.splitlines() if " detections, " in line]
+    assert len(fused) == len(names), r.output  # every good view after it still fused
+    assert (out / "scene.rrd").is_file()
+    # The views were numbered as they came (the cut file took id 1): next-view still finds each one.
+    views = json.loads((out / "run_inputs.json").read_text())["views"]
+    assert [v["name"] for v in views] == names and [v["view_id"] for v in views] == [0, 2, 3]
+    _next_view_between_pictures(out, tmp_path)
 
 
 def test_cli_follows_a_folder_as_images_arrive(scene_dir, tmp_path):

@@ -12,8 +12,9 @@ Two sinks:
   not concatenate into one valid file (CRC error on reading).
 - a viewer, when asked: ``connect`` streams to a running viewer (``rr.connect_grpc``, default address),
   ``spawn`` starts one first. Only the new step is sent each time. A viewer that is not there is a
-  note (the file is written all the same): rerun's gRPC sink buffers silently, so the address is
-  probed once with a plain TCP connection to tell the user.
+  note and no connection (the file is written all the same): rerun's gRPC sink would buffer
+  silently and then fail the run after 10 s, so the address is probed first with a plain TCP
+  connection. A viewer that goes away mid-run is a note too, and the steps go on to the file.
 """
 
 from __future__ import annotations
@@ -90,15 +91,15 @@ class LiveRecording:
             rec.set_log_time_enabled(False)
             if spawn:
                 rec.spawn(connect=True)
-            else:
-                if not viewer_reachable():
-                    self.notes.append(
-                        f"no rerun viewer at {DEFAULT_VIEWER[0]}:{DEFAULT_VIEWER[1]} "
-                        "(start one: `rerun`): "
-                        f"the recording goes to {self.path} only"
-                    )
+                self._viewer = rec
+            elif viewer_reachable():
                 rec.connect_grpc()
-            self._viewer = rec
+                self._viewer = rec
+            else:
+                self.notes.append(
+                    f"no rerun viewer at {DEFAULT_VIEWER[0]}:{DEFAULT_VIEWER[1]} (start one: `rerun`): "
+                    f"the recording goes to {self.path} only"
+                )
 
     @property
     def steps(self) -> int:
@@ -135,9 +136,12 @@ class LiveRecording:
         self._steps.append(step)
         k = len(self._steps) - 1
         if self._viewer is not None:
-            self._viewer.send_blueprint(self._blueprint(step), make_active=True, make_default=True)
-            self._log_step(self._viewer, k, step)
-            self._viewer.flush()
+            try:
+                self._viewer.send_blueprint(self._blueprint(step), make_active=True, make_default=True)
+                self._log_step(self._viewer, k, step)
+                self._viewer.flush()
+            except RuntimeError as err:  # rerun's gRPC sink gave up on the viewer
+                self._lost_viewer(err)
         self.write()
         return time.perf_counter() - t0
 
@@ -165,9 +169,16 @@ class LiveRecording:
         atomic_write_bytes(self.path, data)
         return self.path
 
+    def _lost_viewer(self, err: Exception) -> None:
+        self.notes.append(f"the rerun viewer went away ({err}): the recording goes to {self.path} only")
+        self._viewer = None
+
     def close(self) -> None:
         """Flush and drop the viewer connection (the file is already written)."""
         if self._viewer is not None:
-            self._viewer.flush()
-            self._viewer.disconnect()
+            try:
+                self._viewer.flush()
+                self._viewer.disconnect()
+            except RuntimeError as err:
+                self._lost_viewer(err)
             self._viewer = None

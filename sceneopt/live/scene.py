@@ -30,6 +30,7 @@ import numpy as np
 
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.records import ObjectModel
+from eprogdr.distribution import DetectionDistribution
 from eprogdr.errors import InputError
 from eprogdr.geometry import check_intrinsics, check_pose, invert_pose
 from sceneopt.frontend.association import (
@@ -354,6 +355,7 @@ class LiveScene:
         self._next_index = 0
         self._next_object = 0
         self._members: dict[int, list[SceneDetection]] = {}
+        self._distributions: list[DetectionDistribution] = []
         self._estimate = _empty_estimate(self.scene_id, self.method, ())
 
     # -- state ---------------------------------------------------------------------------------
@@ -371,6 +373,12 @@ class LiveScene:
     def views(self) -> tuple[View, ...]:
         """The views fused so far, in the order they were added."""
         return tuple(self._views)
+
+    @property
+    def distributions(self) -> tuple[DetectionDistribution, ...]:
+        """The distributions of the fused detections, in their index order (``problem.detections``),
+        each with its view id as ``im_id``: what ``sceneopt.outputs`` writes as distributions.npz."""
+        return tuple(self._distributions)
 
     @property
     def reports(self) -> tuple[ViewReport, ...]:
@@ -483,9 +491,11 @@ class LiveScene:
         )
         t_est = time.perf_counter()
         dets: list[SceneDetection] = []
+        kept: list[DetectionDistribution] = []
         for dist in dists:
             if dist is None:
                 continue
+            kept.append(DetectionDistribution(self.scene_id, v, dist))
             if dist.obj_id not in self.models:
                 raise InputError(
                     f"{label}: obj_id {dist.obj_id} has no model (models: {sorted(self.models)})",
@@ -565,6 +575,7 @@ class LiveScene:
                 ids.append(o)
         estimate = self._inc.add_view(view, dets, ids, T_world_cam_init=T_init)
         self._next_index += len(dets)
+        self._distributions.extend(kept)
         for d, o in zip(dets, ids, strict=True):
             self._members.setdefault(o, []).append(d)
         self._views.append(view)
