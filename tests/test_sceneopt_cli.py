@@ -259,7 +259,7 @@ def test_cli_simulate_is_deterministic(tiny_multiview_dataset, tmp_path):
         np.testing.assert_array_equal(x.distribution.samples, y.distribution.samples)
 
 
-def test_support_policy_drops_lone_outliers_and_says_so(exact_run, tiny_multiview_dataset, tmp_path):
+def test_support_policy_leaves_lone_outliers_unfused_and_says_so(exact_run, tiny_multiview_dataset, tmp_path):
     """A lone outlier detection (one view) is an object of its own; the default policy (two views)
     does not fuse it (its view keeps its own estimate) and the summary says so; --min-views 1 fuses it."""
     dist, _ = exact_run

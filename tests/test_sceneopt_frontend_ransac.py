@@ -191,3 +191,43 @@ def test_a_tight_cap_still_recovers_the_scene():
         np.testing.assert_allclose(rel, np.eye(4), atol=1e-6)
     members = sorted(sorted(x.detection_index for x in o.support) for o in s.estimate.objects)
     assert members == sorted(sorted(x.detection_index for x in o.support) for o in s_all.estimate.objects)
+
+
+def test_a_pair_no_hypothesis_can_link_costs_only_the_screening(monkeypatch):
+    # The bound on unknown-camera work (a 5-view scene of disagreeing views took 300 s): a hypothesis
+    # whose centre-screened matches name fewer than min_inliers distinct detections on either side is
+    # dropped before any exact symmetric distance, so such a pair computes none.
+    ds, dets, syms, corners = _scene_detections(2, [1, 2, 3, 4])
+    a = [d for d in dets if d.view_id == 0]
+    b = [d for d in dets if d.view_id == 1]
+    calls = []
+    real = ransac.symmetric_distance
+
+    def counting(*args, **kwargs):
+        calls.append(len(args[0]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ransac, "symmetric_distance", counting)
+    assert ransac.ransac_pair(a, b, syms, corners) is not None and calls  # the scene links
+    # View 1's objects moved apart, each by its own 0.5-1.2 m: every hypothesis (one match) still
+    # screens in its own match, but never three.
+    shifts = {d.index: np.array([0.5 + 0.35 * k, -0.4 * k, 0.3]) for k, d in enumerate(b)}
+    far = [
+        dataclasses.replace(
+            d,
+            components=tuple(
+                dataclasses.replace(c, T_cam_obj=_translated(c.T_cam_obj, shifts[d.index]))
+                for c in d.components
+            ),
+        )
+        for d in b
+    ]
+    calls.clear()
+    assert ransac.ransac_pair(a, far, syms, corners) is None
+    assert calls == []  # no exact distance was computed
+
+
+def _translated(T: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    T = T.copy()
+    T[:3, 3] += dt
+    return T

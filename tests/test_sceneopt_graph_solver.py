@@ -305,3 +305,57 @@ def test_schur_marginals_equal_the_dense_inverse(n_cams, n_objs):
     singular = dataclasses.replace(system, Da=np.zeros_like(system.Da), W=np.zeros_like(system.W))
     with pytest.raises(RuntimeError, match="singular Gauss–Newton system"):
         SchurMarginals(singular, list(range(n_cams + n_objs)))
+
+
+def test_a_gtsam_failure_in_the_hybrid_search_is_a_note_on_that_object_not_a_crash(monkeypatch):
+    # RGB-only components made gtsam raise IndeterminateSystem inside the hybrid mode search and ended
+    # the run; now that object keeps its top components and current pose, with a note.
+    import sceneopt.graph.solver as solver
+
+    scene = toy_scene(3, 2, 2, cameras="known", seed=1)
+    real = solver.hybrid_object_modes
+    calls = []
+
+    def fail_on_first_object(mixes, cams, T, name, *args):
+        calls.append(name)
+        if len(calls) == 1:
+            raise RuntimeError("Indeterminant linear system detected while working near variable 7")
+        return real(mixes, cams, T, name, *args)
+
+    monkeypatch.setattr(solver, "hybrid_object_modes", fail_on_first_object)
+    est = solve_scene(scene.problem, "hybrid")
+    assert len(est.objects) == 2
+    said = [n for n in est.notes if "hybrid mode search failed" in n]
+    assert len(said) >= 1 and calls[0].split(" (")[0] in said[0] and "Indeterminant" in said[0]
+    failed = int(calls[0].split()[1])
+    top = [s.selected_component for s in est.objects[failed].support]
+    assert top == [0] * len(top)  # the toy's top components are the right ones
+    eo, _ = _max_errors(scene, est)
+    assert eo < 1e-3
+
+
+def test_a_gtsam_failure_in_the_refinement_keeps_the_last_good_iterate(monkeypatch):
+    import gtsam
+
+    import sceneopt.graph.solver as solver
+
+    scene = toy_scene(3, 2, 1, cameras="unknown", measurement_noise=True, seed=2)
+    Real = gtsam.LevenbergMarquardtOptimizer
+
+    class FailsOnSecondIteration:
+        def __init__(self, *args):
+            self._opt, self._n = Real(*args), 0
+
+        def iterate(self):
+            self._n += 1
+            if self._n == 2:
+                raise RuntimeError("Indeterminant linear system detected")
+            return self._opt.iterate()
+
+        def __getattr__(self, name):
+            return getattr(self._opt, name)
+
+    monkeypatch.setattr(solver.gtsam, "LevenbergMarquardtOptimizer", FailsOnSecondIteration)
+    est = solve_scene(scene.problem, "hybrid", SceneSolverOptions(backend="gtsam"))
+    assert any("solve stopped at iteration 2" in n for n in est.notes), est.notes
+    assert len(est.objects) == 2 and all(np.isfinite(o.T_world_obj).all() for o in est.objects)
