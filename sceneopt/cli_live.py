@@ -24,6 +24,7 @@ import typer
 from eprogdr.bop.records import ImageRecord
 from eprogdr.cli_support import cli_errors, interrupted_exit
 from eprogdr.errors import InputError
+from eprogdr.output_paths import check_output
 from sceneopt.inputs.images import CAMERAS_JSON, SCENE_CAMERA_JSON, ImageSet, load_image_set
 
 RRD_NAME = "scene.rrd"
@@ -167,6 +168,9 @@ def live_command(
     ),
     samples: int | None = typer.Option(None, "--samples", help="Pose samples per detection."),
     device: str | None = typer.Option(None, "--device", help="torch device (default: CUDA when available)."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the outputs of an earlier run in --out.", metavar=""
+    ),
 ) -> None:
     """Fuse a folder's images one view at a time (follow it, or --replay it) into DIR/scene.rrd."""
     from sceneopt.job.inputs import load_detector, load_estimator, resolve_models
@@ -181,6 +185,7 @@ def live_command(
             raise InputError(f"expected --poll > 0 and --timeout >= 0, got {poll}, {timeout}", field="--poll")
         if not folder.is_dir():
             raise InputError("image folder not found", path=folder, field="FOLDER")
+        check_output(out, inputs={"FOLDER": folder}, kind="folder", overwrite=overwrite)
         images = load_image_set(folder) if replay else None
         if images is None and (folder / SCENE_CAMERA_JSON).is_file():
             images = load_image_set(folder, decode=False)  # for the dataset's models

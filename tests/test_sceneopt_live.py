@@ -408,3 +408,12 @@ def test_cli_bad_input_is_one_line(scene_dir, tmp_path):
     assert r.exit_code == 2 and "image folder not found" in _flat(r)
     r = runner.invoke(app, ["live", str(scene_dir), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "give exactly one of --detector and --gt-boxes" in _flat(r)
+    # An earlier run's folder (or anything else in it) is not replaced without --overwrite.
+    (tmp_path / "earlier").mkdir()
+    (tmp_path / "earlier" / "scene.json").write_text("{}")
+    args = ["live", str(scene_dir), "--out", str(tmp_path / "earlier"), "--gt-boxes", "--replay"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2 and "is a folder that is not empty; pass --overwrite" in _flat(r)
+    assert (tmp_path / "earlier" / "scene.json").read_text() == "{}"
+    r = runner.invoke(app, ["live", str(scene_dir), "--out", str(scene_dir), "--gt-boxes", "--replay"])
+    assert r.exit_code == 2 and "is also the input FOLDER" in _flat(r)
