@@ -62,5 +62,5 @@ def test_readme_commands_run_as_written(tmp_path):
         assert r.returncode == 0, f"{cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
     assert (tmp_path / "fused" / "scene.json").is_file() and (tmp_path / "scores.json").is_file()
     assert (tmp_path / "scene" / "sceneopt_run.json").is_file()
-    assert (tmp_path / "live" / "scene.rrd").is_file() and (tmp_path / "scene" / "next_views.rrd").is_file()
+    assert (tmp_path / "live" / "scene.rrd").is_file() and (tmp_path / "live" / "next_views.rrd").is_file()
     assert (tmp_path / "model.pt").is_file() and (tmp_path / "dists.npz").is_file()
