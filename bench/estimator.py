@@ -148,7 +148,7 @@ def run(args) -> dict:
         est.check_models(models, ds.models_dir)
     p1, p2 = [], []
     seconds, n_rois = 0.0, 0
-    ell, hdr, right = [], [], []
+    hdr = []
     for rec in ds.images(args.split):
         dets = ground_truth_detections(rec, est2.obj_ids)
         if not dets:
@@ -168,15 +168,6 @@ def run(args) -> dict:
         keep = [i for i, dist in enumerate(dists) if dist is not None]
         for i in keep:
             p2.append(PoseEstimate(rec.scene_id, rec.im_id, dets[i].obj_id, dets[i].score, dists[i].mode))
-        T_true = []
-        for i in keep:
-            g, dist = gts[i], dists[i]
-            Tg = _closest_symmetric(dist.mode, g.T_cam_obj, syms[g.obj_id])
-            T_true.append(Tg)
-            xi = se3_log(invert_pose(dist.mode) @ Tg)
-            ell.append(float(xi @ np.linalg.solve(dist.covariance, xi)))
-            err_fn = adi if len(syms[g.obj_id]) > 1 else add
-            right.append(float(err_fn(dist.mode, Tg, eval_pts[g.obj_id])) < 0.1 * models[g.obj_id].diameter)
         dists_d = est2.predict(img, rec.camera.K, dets, load_depth(rec)) if rec.depth_path else []
         for i, dist in enumerate(dists_d):
             if dist is not None:
@@ -188,21 +179,25 @@ def run(args) -> dict:
                 o = gts[i].obj_id
                 row = _depth_and_confidence(dist, gts[i].T_cam_obj, conf_pts[o], conf_syms[o],
                                             models[o].diameter)
-                Tg = _closest_symmetric(dist.mode, gts[i].T_cam_obj, syms[o])
+                # the ground truth's symmetric member nearest the mode, in its Laplace ellipsoid or not
+                row["T_true"] = Tg = _closest_symmetric(dist.mode, gts[i].T_cam_obj, syms[o])
                 xi = se3_log(invert_pose(dist.mode) @ Tg)
                 row["ell"] = float(xi @ np.linalg.solve(dist.covariance, xi))
                 err_fn = adi if len(syms[o]) > 1 else add
                 row["right"] = float(err_fn(dist.mode, Tg, eval_pts[o])) < 0.1 * models[o].diameter
                 depth_rows[name].append(row)
         if keep:
+            T_true = np.stack([r["T_true"] for r in depth_rows["rgb"][-len(keep):]])  # this image's, in order
             out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])
-            hdr.extend(hdr_levels([dists[i] for i in keep], np.stack(T_true), out2.x3d, out2.x2d, out2.w2d,
+            hdr.extend(hdr_levels([dists[i] for i in keep], T_true, out2.x3d, out2.x2d, out2.w2d,
                                   batch["K"], n_train_points=est2.n_train_points,
                                   depth_range=est2.depth_range([dets[i] for i in keep], batch["K"])).tolist())
     s1 = evaluate(ds, args.split, p1, progress=False)
     s2 = evaluate(ds, args.split, p2, progress=False)
     s2d = evaluate(ds, args.split, p2d, progress=False) if p2d else None
-    ell, hdr, right = np.array(ell), np.array(hdr), np.array(right, dtype=bool)
+    ell = np.array([r["ell"] for r in depth_rows["rgb"]])
+    right = np.array([r["right"] for r in depth_rows["rgb"]], dtype=bool)
+    hdr = np.array(hdr)
     q50, q90 = chi2.ppf(0.5, 6), chi2.ppf(0.9, 6)
 
     def frac(mask):

@@ -248,21 +248,35 @@ def live_command(
 
 
 def fused_image_set(folder: Path, view_ids: dict[str, int]) -> ImageSet:
-    """The images of a followed plain folder that a live run fused (file name -> view id), each read as
-    the run read it: the folder may hold images it skipped (a corrupt file) or not yet added."""
-    path = folder / CAMERAS_JSON
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as err:
-        raise InputError(f"cannot read ({err})", path=path) from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("images"), dict):
-        raise InputError("expected an object with 'images'", path=path, field="images")
-    missing = sorted(n for n in view_ids if n not in doc["images"] or not (folder / n).is_file())
+    """The images a live run fused (file name -> view id), under those view ids, each read as the run
+    read it: a followed plain folder may hold images it skipped (a corrupt file) or not yet added, so
+    only the fused ones are read (``_one_plain_image``); a BOP scene folder is read whole."""
+    if (folder / SCENE_CAMERA_JSON).is_file():
+        whole = load_image_set(folder, decode=False)
+        by_name = {name: im for im, name in whole.names.items()}
+        read = {n: whole.records[by_name[n]] for n in view_ids if n in by_name}
+        covs = {view_ids[n]: whole.camera_covariances[by_name[n]]
+                for n in read if by_name[n] in whole.camera_covariances}
+        where = whole.camera_file()
+    else:
+        where = folder / CAMERAS_JSON
+        try:
+            doc = json.loads(where.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as err:
+            raise InputError(f"cannot read ({err})", path=where) from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("images"), dict):
+            raise InputError("expected an object with 'images'", path=where, field="images")
+        read = {n: _one_plain_image(folder, n, doc) for n in view_ids
+                if n in doc["images"] and (folder / n).is_file()}
+        whole, covs = None, {}
+    missing = sorted(set(view_ids) - set(read))
     if missing:
-        raise InputError(f"the live run's images {missing[:3]} are no longer in the folder", path=path)
-    records = {v: dataclasses.replace(_one_plain_image(folder, n, doc), im_id=v) for n, v in view_ids.items()}
-    return ImageSet(root=folder, kind="folder", scene_id=0, records=records,
-                    names={v: n for n, v in view_ids.items()})
+        raise InputError(f"the live run's images {missing[:3]} are no longer in the folder", path=where)
+    records = {view_ids[n]: dataclasses.replace(rec, im_id=view_ids[n]) for n, rec in read.items()}
+    names = {v: n for n, v in view_ids.items()}
+    if whole is not None:
+        return dataclasses.replace(whole, records=records, names=names, camera_covariances=covs)
+    return ImageSet(root=folder, kind="folder", scene_id=0, records=records, names=names)
 
 
 def write_next_view_inputs(out: Path, scene, folder: Path, models: str | None, names: dict[int, str]) -> None:

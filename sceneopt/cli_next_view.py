@@ -67,22 +67,6 @@ def _run_inputs(
     return root, models if models is not None else doc.get("models"), view_ids
 
 
-def _renumbered(image_set, view_ids: dict[str, int], path: Path):
-    """The images that a live run fused, under the view ids it gave them."""
-    import dataclasses
-
-    by_name = {name: im for im, name in image_set.names.items()}
-    missing = sorted(set(view_ids) - set(by_name))
-    if missing:
-        raise InputError(f"the live run's images {missing[:3]} are not in {image_set.root}", path=path)
-    records = {v: dataclasses.replace(image_set.records[by_name[n]], im_id=v) for n, v in view_ids.items()}
-    covs = {v: image_set.camera_covariances[by_name[n]] for n, v in view_ids.items()
-            if by_name[n] in image_set.camera_covariances}
-    return dataclasses.replace(
-        image_set, records=records, names={v: n for n, v in view_ids.items()}, camera_covariances=covs
-    )
-
-
 def load_run(
     scene_dir: Path, images: Path | None = None, models: str | None = None, scene_id: int | None = None
 ):
@@ -90,7 +74,7 @@ def load_run(
     from eprogdr.distribution import load_distributions
     from sceneopt.cli_live import fused_image_set
     from sceneopt.frontend.problems import build_problems
-    from sceneopt.inputs.images import SCENE_CAMERA_JSON, load_image_set
+    from sceneopt.inputs.images import load_image_set
     from sceneopt.job.inputs import resolve_models
     from sceneopt.outputs.export import load_scene_json
 
@@ -113,12 +97,10 @@ def load_run(
         )
     estimate = by_id[sid]
     image_root, model_src, view_ids = _run_inputs(scene_dir, images, models)
-    if view_ids is not None and not (image_root / SCENE_CAMERA_JSON).is_file():
-        image_set = fused_image_set(image_root, view_ids)  # a followed folder, as sceneopt live read it
+    if view_ids is not None:  # a sceneopt live folder: its fused images, under its view ids
+        image_set = fused_image_set(image_root, view_ids)
     else:
         image_set = load_image_set(image_root, decode=False)
-        if view_ids is not None:
-            image_set = _renumbered(image_set, view_ids, scene_dir / RUN_INPUTS)
     model_map, _ = resolve_models(model_src, image_set)
     dists = [d for d in load_distributions(scene_dir / "distributions.npz") if d.scene_id == sid]
     if not dists:

@@ -307,10 +307,11 @@ def test_cli_connect_to_no_viewer_says_so_and_still_writes_the_recording(scene_d
     RrdReader(out / "scene.rrd").store()
 
 
-def _copy_views_then_entries(src, folder, names, entries, extra=None):
+def _copy_views_then_entries(src, folder, names, extra=None):
     """Copy src's images into folder as names (each image first, then its cameras.json entry); extra:
     {position: (file name, bytes)} files written, with an entry, before the image at that position."""
-    for k, (im, name) in enumerate(zip(src.im_ids, names, strict=False)):
+    entries = {}
+    for k, (im, name) in enumerate(zip(src.im_ids, names, strict=True)):
         if extra and k in extra:
             bad, data = extra[k]
             (folder / bad).write_bytes(data)
@@ -333,7 +334,7 @@ def test_cli_a_corrupt_image_arriving_mid_run_is_reported_and_skipped(scene_dir,
     names = [f"{im:06d}.png" for im in src.im_ids]
     # Between the first and the second view, a file that is no image (a transfer cut short).
     extra = {1: ("000000_cut.png", b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)}
-    t = threading.Thread(target=_copy_views_then_entries, args=(src, folder, names, {}, extra))
+    t = threading.Thread(target=_copy_views_then_entries, args=(src, folder, names, extra))
     t.start()
     out = tmp_path / "out"
     args = ["live", str(folder), "--out", str(out), "--models", "demo", "--estimator", "demo"]
@@ -356,21 +357,8 @@ def test_cli_follows_a_folder_as_images_arrive(scene_dir, tmp_path):
     src = load_image_set(scene_dir)
     folder = tmp_path / "incoming"
     folder.mkdir()
-    entries = {}
-
-    def copy():
-        for im in src.im_ids:
-            rec = src.records[im]
-            name = f"{im:06d}.png"
-            shutil.copy(rec.rgb_path, folder / name)
-            time.sleep(0.3)  # the image first, its entry after: it must wait for the entry
-            entries[name] = {"K": rec.camera.K.tolist(), "T_world_cam": rec.camera.T_world_cam.tolist()}
-            tmp = folder / "cameras.json.tmp"
-            tmp.write_text(json.dumps({"images": entries}))
-            tmp.replace(folder / "cameras.json")
-            time.sleep(0.5)
-
-    t = threading.Thread(target=copy)
+    names = [f"{im:06d}.png" for im in src.im_ids]
+    t = threading.Thread(target=_copy_views_then_entries, args=(src, folder, names))
     t.start()
     out = tmp_path / "out"
     r = runner.invoke(
