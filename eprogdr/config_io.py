@@ -184,7 +184,10 @@ class OptimConfig:
 
     The learning rate rises linearly from ``warmup_factor``·lr over ``warmup_steps``, stays flat until
     ``anneal_point``·max_steps, then follows a cosine to 0 at ``max_steps``. ``grad_clip``: the largest
-    gradient norm (larger ones are scaled down to it).
+    gradient norm (larger ones are scaled down to it). ``backbone_lr_scale``: the backbone's learning rate
+    as a multiple of the rest's (pretrained features are often fine-tuned slower than a new head);
+    ``backbone_freeze_steps``: the backbone's learning rate is 0 for this many first steps, so a new head
+    first learns on the pretrained features (``eprogdr.train.run.create_scheduler``).
     """
 
     lr: float = 8e-4
@@ -193,6 +196,8 @@ class OptimConfig:
     warmup_factor: float = 0.001
     anneal_point: float = 0.72
     grad_clip: float = 10.0
+    backbone_lr_scale: float = 1.0
+    backbone_freeze_steps: int = 0
 
     def __post_init__(self) -> None:
         check_number(self.lr, "lr", gt=0, le=10)
@@ -201,6 +206,8 @@ class OptimConfig:
         check_number(self.warmup_factor, "warmup_factor", gt=0, le=1)
         check_number(self.anneal_point, "anneal_point", ge=0, le=1)
         check_number(self.grad_clip, "grad_clip", gt=0)
+        check_number(self.backbone_lr_scale, "backbone_lr_scale", gt=0, le=10)
+        check_int(self.backbone_freeze_steps, "backbone_freeze_steps", lo=0, hi=MAX_STEPS)
 
 
 # ----------------------------------------------------------------------------------------- reading

@@ -124,3 +124,44 @@ def test_the_normalisation_travels_with_the_weights():
     fresh = _net(None, load=False)
     fresh.load_state_dict(legacy)
     assert fresh.input_norm.mean.flatten().tolist() == list(IDENTITY[0])
+
+
+def test_frozen_batch_norm_keeps_the_imagenet_statistics_through_training():
+    frozen = create_backbone(
+        "tf_efficientnet_lite0", "efficientnet-lite0", batch_norm="frozen", out_indices=(-1,)
+    )
+    src = _package_state()
+    assert not any("bn" in n for n, _ in frozen.named_parameters())  # nothing of theirs for an optimizer
+    frozen.train()
+    opt = torch.optim.SGD(frozen.parameters(), lr=0.1)
+    frozen(torch.rand(4, 3, 64, 64))[-1].square().mean().backward()
+    opt.step()
+    state = frozen.state_dict()
+    # a train-mode step moved the convolutions, not the statistics or the affine of the norms
+    torch.testing.assert_close(state["bn1.running_mean"], src["_bn0.running_mean"], rtol=0, atol=0)
+    torch.testing.assert_close(state["bn1.weight"], src["_bn0.weight"], rtol=0, atol=0)
+    assert not torch.equal(state["conv_stem.weight"], src["_conv_stem.weight"])
+    # a checkpoint of it loads over an inference build (no weights loaded) and computes the same
+    cfg = NetworkConfig(
+        backbone="tf_efficientnet_lite0",
+        pretrained="efficientnet-lite0",
+        batch_norm="frozen",
+        input_res=64,
+        output_res=16,
+        head_channels=32,
+        pnp_channels=32,
+    )
+    net = EProGDR(cfg, np.zeros((1, 3)), np.ones((1, 3))).eval()
+    other = EProGDR(cfg, np.zeros((1, 3)), np.ones((1, 3)), load_pretrained=False).eval()
+    other.load_state_dict(net.state_dict())
+    x = torch.rand(2, 3, 64, 64)
+    torch.testing.assert_close(other.backbone(x)[-1], net.backbone(x)[-1])
+
+
+def test_batch_norm_values_are_checked():
+    with pytest.raises(InputError, match="network.batch_norm: expected one of \\['train', 'frozen'\\]"):
+        config_from_mapping({"network": {"batch_norm": "eval"}})
+    with pytest.raises(InputError, match="network.batch_norm: frozen keeps the pretrained statistics"):
+        config_from_mapping({"network": {"batch_norm": "frozen", "pretrained": None}})
+    frozen = {"batch_norm": "frozen", "pretrained": "efficientnet-lite0"}
+    assert config_from_mapping({"network": frozen}).network.batch_norm == "frozen"

@@ -89,6 +89,8 @@ def test_optimizer_and_head_init_are_checked():
         ("time_limit_min: .nan", "time_limit_min: expected a finite number >= 0"),
         ("split: ../train_pbr", "split: expected the name of a split folder"),
         ("network: {num_regions: 0}", "network.num_regions: expected a positive integer"),
+        ("phase1: {optim: {backbone_lr_scale: 0}}", "phase1.optim.backbone_lr_scale: expected a finite"),
+        ("phase2: {optim: {backbone_freeze_steps: -1}}", "phase2.optim.backbone_freeze_steps: expected"),
         ("phase1: {optim: {lr: 1" + "0" * 400 + "}}", "phase1.optim.lr: expected a finite number"),
     ],
 )

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+import timm.optim
 import torch
 import yaml
 from torch.utils.data import default_collate
@@ -25,7 +26,14 @@ from eprogdr.pnp.layer import EProPnP
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, load_config
 from eprogdr.train.losses import total_loss
-from eprogdr.train.run import RANGER, create_optimizer
+from eprogdr.train.run import (
+    BACKBONE_GROUP,
+    RANGER,
+    create_optimizer,
+    create_scheduler,
+    optimizer_step,
+    parameter_groups,
+)
 from eprogdr.train.sampler import GlobalBatchSampler
 from eprogdr.train.schedule import lr_factor
 from eprogdr.train.trainer import NET_INPUTS, crop_bounds, object_tensors, set_trainable, train
@@ -221,6 +229,45 @@ def test_schedule_warms_up_stays_flat_then_anneals():
     assert lr_factor(10, 100, o) == lr_factor(49, 100, o) == 1.0
     assert lr_factor(75, 100, o) == pytest.approx(0.5)
     assert lr_factor(100, 100, o) == pytest.approx(0.0)
+
+
+def test_the_backbone_trains_at_its_own_rate_and_can_wait_for_the_head(fixed_batch):
+    from eprogdr.train.config import OptimConfig
+
+    cfg, geoms, obj_ids, batch = fixed_batch
+    torch.manual_seed(0)
+    model = EProGDR(
+        cfg.network,
+        np.stack([geoms[o].bbox_min for o in obj_ids]),
+        np.stack([geoms[o].bbox_size for o in obj_ids]),
+    )
+    set_trainable(model, 1)
+    assert parameter_groups(model, OptimConfig()) is model  # timm's own grouping of the module
+    o = OptimConfig(lr=1e-3, warmup_steps=0, backbone_lr_scale=0.1, backbone_freeze_steps=2)
+    groups = parameter_groups(model, o)
+    # every trainable parameter once, with the weight decay timm gives it in the whole module
+    timm_groups = timm.optim.param_groups_weight_decay(model, 0.01)
+    timm_wd = {id(p): g["weight_decay"] for g in timm_groups for p in g["params"]}
+    ours = {id(p): g for g in groups for p in g["params"]}
+    assert sum(len(g["params"]) for g in groups) == len(ours) == len(timm_wd)
+    assert all(ours[i]["weight_decay"] == wd for i, wd in timm_wd.items())
+    backbone = {id(p) for p in model.backbone.parameters()}
+    assert {i for i, g in ours.items() if g.get(BACKBONE_GROUP)} == backbone
+    assert not groups[0].get(BACKBONE_GROUP)  # group 0, the one the logs show, is the head's
+
+    opt = create_optimizer(groups, "adamw", o.lr, o.weight_decay)
+    sched = create_scheduler(opt, 10, o)
+    objects = object_tensors(geoms, obj_ids, torch.device("cpu"))
+    before = [p.detach().clone() for p in model.backbone.parameters()]
+    changed = []
+    for _ in range(3):
+        loss, _ = total_loss(PHASE1_LOSSES, model(**{k: batch[k] for k in NET_INPUTS}), batch, objects)
+        optimizer_step(loss, [p for p in model.parameters() if p.requires_grad], opt, sched, 10.0)
+        moved = any(not torch.equal(a, b) for a, b in zip(before, model.backbone.parameters(), strict=True))
+        changed.append(moved)
+    assert changed == [False, False, True]  # frozen for the first two steps only
+    lrs = {bool(g.get(BACKBONE_GROUP)): g["lr"] for g in opt.param_groups}
+    assert lrs[True] == pytest.approx(0.1 * lrs[False]) and lrs[False] > 0
 
 
 @pytest.mark.slow

@@ -35,11 +35,12 @@ from eprogdr.train.run import (
     TrainingRun,
     check_init_network,
     create_optimizer,
+    create_scheduler,
     open_run_dir,
     optimizer_step,
+    parameter_groups,
     to_device,
 )
-from eprogdr.train.schedule import lr_factor
 
 VAL_BATCH = 8
 
@@ -189,10 +190,10 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = create_optimizer(params, config.optimizer, config.optim.lr, config.optim.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda k: lr_factor(k, config.max_steps, config.optim)
+    optimizer = create_optimizer(
+        parameter_groups(model, config.optim), config.optimizer, config.optim.lr, config.optim.weight_decay
     )
+    scheduler = create_scheduler(optimizer, config.max_steps, config.optim)
     gen = torch.Generator().manual_seed(config.seed * 7919 + info.rank)
     run = TrainingRun(run_dir, info, config.max_steps, on_log, ckpt)
     if ckpt is not None:

@@ -73,12 +73,15 @@ def create_backbone(
     pretrained: str | None,
     *,
     load_weights: bool = True,
+    batch_norm: str = "train",
     field: str = "network",
     **timm_kwargs: Any,
 ) -> nn.Module:
     """``timm.create_model(backbone, features_only=True, **timm_kwargs)`` with the weights of ``pretrained``
     (module docstring); ``load_weights=False`` builds the architecture only (the caller loads a checkpoint
-    over it). InputError naming ``{field}.backbone`` or ``{field}.pretrained`` for what does not fit."""
+    over it). ``batch_norm="frozen"``: its BatchNorm layers become timm's frozen ones, holding the loaded
+    statistics (``NetworkConfig.batch_norm``; the same tensor names, so a checkpoint loads over them).
+    InputError naming ``{field}.backbone`` or ``{field}.pretrained`` for what does not fit."""
     hub = pretrained == TIMM_HUB and load_weights
     try:
         model = timm.create_model(backbone, pretrained=hub, features_only=True, **timm_kwargs)
@@ -90,6 +93,8 @@ def create_backbone(
         ) from None
     if load_weights and pretrained is not None and pretrained != TIMM_HUB:
         load_backbone_weights(model, backbone, pretrained, field=f"{field}.pretrained")
+    if batch_norm == "frozen":
+        model = timm.layers.freeze_batch_norm_2d(model)
     return model
 
 

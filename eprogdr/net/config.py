@@ -13,6 +13,10 @@ HeadInit = Literal["gdrnpp", "torch"]
 with std 0.001 as GDRNPP; ``torch``, PyTorch's default (Kaiming-uniform). Under Adam-type optimizers a
 step moves every weight by about the learning rate, so weights of 0.001 in front of a scale-invariant
 GroupNorm change direction almost completely at each step until they have grown: ``docs/training.md``."""
+BatchNorm = Literal["train", "frozen"]
+"""The backbone's BatchNorm layers: ``train`` (batch statistics, learnt affine, as GDRNPP) or ``frozen``
+(the pretrained running statistics and affine kept fixed: timm's ``FrozenBatchNorm2d``, the usual choice
+where the batch is small; it needs pretrained weights to keep)."""
 MAX_INPUT_RES = 2048
 MAX_CHANNELS = 4096
 MAX_REGIONS = 1024
@@ -29,7 +33,7 @@ class NetworkConfig:
     head_channels: the geometry head's width (256 published). pnp_channels: Patch-PnP's conv width (128
     published). num_regions: the surface regions of the head's region classification and of Patch-PnP's
     attention (64 published; the training labels use as many farthest-point regions).
-    head_init: :data:`HeadInit`.
+    head_init: :data:`HeadInit`. batch_norm: :data:`BatchNorm`.
     backbone_kwargs: extra arguments of ``timm.create_model``, e.g. ``{ls_init_value: 1.0}``: ConvNeXt's
     layer scales start at 1e-6, which keeps a from-scratch network's blocks nearly off for the first
     thousands of steps (fine over 300 ImageNet epochs, not on a CPU budget).
@@ -43,6 +47,7 @@ class NetworkConfig:
     pnp_channels: int = 128
     num_regions: int = 64
     head_init: HeadInit = "gdrnpp"
+    batch_norm: BatchNorm = "train"
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -50,6 +55,16 @@ class NetworkConfig:
         if self.head_init not in get_args(HeadInit):
             raise InputError(
                 f"expected one of {list(get_args(HeadInit))}, got {self.head_init!r}", field="head_init"
+            )
+        if self.batch_norm not in get_args(BatchNorm):
+            raise InputError(
+                f"expected one of {list(get_args(BatchNorm))}, got {self.batch_norm!r}", field="batch_norm"
+            )
+        if self.batch_norm == "frozen" and self.pretrained is None:
+            raise InputError(
+                "frozen keeps the pretrained statistics, and pretrained is null (random weights): "
+                "set pretrained or batch_norm: train",
+                field="batch_norm",
             )
         if not isinstance(self.backbone_kwargs, dict) or not all(
             isinstance(k, str) for k in self.backbone_kwargs

@@ -81,6 +81,7 @@ class EProGDR(nn.Module):
             config.backbone,
             config.pretrained,
             load_weights=load_pretrained,
+            batch_norm=config.batch_norm,
             out_indices=(-1,),
             **config.backbone_kwargs,
         )

@@ -36,11 +36,12 @@ from torch.utils.data import DataLoader, Dataset
 
 from eprogdr.atomic_io import atomic_write_text
 from eprogdr.checkpoints.io import load_checkpoint, save_checkpoint
-from eprogdr.config_io import changed_fields
+from eprogdr.config_io import OptimConfig, changed_fields
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
 from eprogdr.train.distributed import DistInfo, barrier
 from eprogdr.train.sampler import GlobalBatchSampler
+from eprogdr.train.schedule import lr_factor
 
 OnLog = Callable[[int, int, dict[str, float]], None]
 """``on_log(step, max_steps, values)``: called on rank 0 at every log and validation step."""
@@ -249,6 +250,50 @@ def create_optimizer(
         return timm.optim.create_optimizer_v2(params, name, lr=lr, weight_decay=weight_decay, **extra)
     except (AssertionError, ValueError, KeyError) as e:
         raise InputError(f"timm has no optimizer {name!r} ({e})", field=field) from None
+
+
+BACKBONE_GROUP = "backbone"
+"""The key that marks the backbone's parameter groups (:func:`parameter_groups`)."""
+
+
+def parameter_groups(model: torch.nn.Module, optim: OptimConfig) -> torch.nn.Module | list[dict[str, Any]]:
+    """What :func:`create_optimizer` gets for ``model`` (a network with a ``backbone``).
+
+    The module itself (timm's two weight-decay groups) when the backbone trains as the rest does; else
+    timm's groups of the rest (first, so group 0's rate is the base one that the logs show) and of the
+    backbone, at ``lr · backbone_lr_scale`` and marked :data:`BACKBONE_GROUP` for :func:`create_scheduler`.
+    The module is kept for the plain case so that the runs' checkpoints before these options resume."""
+    import timm.optim
+
+    if optim.backbone_lr_scale == 1.0 and optim.backbone_freeze_steps == 0:
+        return model
+    backbone_ids = {id(p) for p in model.backbone.parameters()}
+    head, backbone = [], []
+    for g in timm.optim.param_groups_weight_decay(model, optim.weight_decay):
+        ours = [p for p in g["params"] if id(p) not in backbone_ids]
+        theirs = [p for p in g["params"] if id(p) in backbone_ids]
+        if ours:
+            head.append({**g, "params": ours})
+        if theirs:
+            backbone.append(
+                {**g, "params": theirs, "lr": optim.lr * optim.backbone_lr_scale, BACKBONE_GROUP: True}
+            )
+    return head + backbone
+
+
+def create_scheduler(
+    optimizer: torch.optim.Optimizer, max_steps: int, optim: OptimConfig
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """GDRNPP's flat-and-anneal factor (``eprogdr.train.schedule``) for every parameter group; the
+    backbone's groups (:func:`parameter_groups`) stay at 0 for the first ``backbone_freeze_steps``."""
+
+    def factor(backbone: bool) -> Callable[[int], float]:
+        if backbone and optim.backbone_freeze_steps:
+            return lambda s: 0.0 if s < optim.backbone_freeze_steps else lr_factor(s, max_steps, optim)
+        return lambda s: lr_factor(s, max_steps, optim)
+
+    lambdas = [factor(bool(g.get(BACKBONE_GROUP))) for g in optimizer.param_groups]
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambdas)
 
 
 def optimizer_step(

@@ -47,11 +47,12 @@ from eprogdr.train.run import (
     TrainingRun,
     check_init_network,
     create_optimizer,
+    create_scheduler,
     open_run_dir,
     optimizer_step,
+    parameter_groups,
     to_device,
 )
-from eprogdr.train.schedule import lr_factor
 
 NET_INPUTS = ("roi_img", "class_index", "coord2d", "x2d", "center", "box_wh", "zoom", "scale", "K")
 BOUNDS_MARGIN = 30 / 64
@@ -309,11 +310,13 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     # layer scales (timm's 1-D parameter groups): coupled L2 at 0.01 drove every layer scale of a
     # from-scratch ConvNeXt to 0, turning its blocks off.
     optimizer = create_optimizer(
-        model, pcfg.optimizer, pcfg.optim.lr, pcfg.optim.weight_decay, field=f"phase{phase}.optimizer"
+        parameter_groups(model, pcfg.optim),
+        pcfg.optimizer,
+        pcfg.optim.lr,
+        pcfg.optim.weight_decay,
+        field=f"phase{phase}.optimizer",
     )
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, pcfg.max_steps, pcfg.optim)
-    )
+    scheduler = create_scheduler(optimizer, pcfg.max_steps, pcfg.optim)
     gen = torch.Generator(device=device).manual_seed(config.seed * 7919 + info.rank)
     run = TrainingRun(run_dir, info, pcfg.max_steps, on_log, ckpt)
     if ckpt is not None:
