@@ -172,6 +172,32 @@ def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny
     assert [yaml.safe_load(x)["step"] for x in lines if "loss" in x][-1] == 4
 
 
+def test_resume_from_an_optimizer_state_of_other_parameter_groups_is_one_line(tiny_train_dataset, tmp_path):
+    cfg = load_config(TINY_CONFIG)
+    cfg = dataclasses.replace(
+        cfg, phase1=dataclasses.replace(cfg.phase1, max_steps=4, checkpoint_every=2, val_every=100)
+    )
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_3(step, total, values):
+        if step == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(cfg, tiny_train_dataset, 1, tmp_path / "run", on_log=kill_at_3)
+    last = tmp_path / "run" / "last.pt"
+    ck = load_checkpoint(last)
+    # one group where this version makes two: an optimizer state of an earlier grouping
+    ck["optimizer"]["param_groups"] = ck["optimizer"]["param_groups"][:1]
+    save_checkpoint(last, ck)
+    with pytest.raises(InputError) as e:
+        train(cfg, tiny_train_dataset, 1, tmp_path / "run", resume=True)
+    msg = str(e.value)
+    assert msg.startswith(f"{last}: --resume: the optimizer state does not fit") and "\n" not in msg, msg
+
+
 def test_run_folders_are_not_overwritten_and_resume_needs_a_checkpoint(tiny_train_dataset, tmp_path):
     cfg = load_config(TINY_CONFIG)
     (tmp_path / "busy").mkdir()

@@ -36,6 +36,7 @@ from eprogdr.train.run import (
     check_init_network,
     create_optimizer,
     create_scheduler,
+    load_optimizer_state,
     open_run_dir,
     optimizer_step,
     parameter_groups,
@@ -198,8 +199,7 @@ def _train(config, dataset_dir: Path, run_dir: Path, init, resume: bool, on_log,
     run = TrainingRun(run_dir, info, config.max_steps, on_log, ckpt)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
+        load_optimizer_state(optimizer, scheduler, ckpt, run_dir)
         run.restore_rng(ckpt, gen)
     ddp = DistributedDataParallel(model) if info.world_size > 1 else model
 

@@ -296,6 +296,25 @@ def create_scheduler(
     return torch.optim.lr_scheduler.LambdaLR(optimizer, lambdas)
 
 
+def load_optimizer_state(
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    ckpt: Mapping[str, Any],
+    run_dir: Path,
+) -> None:
+    """A resumed run's optimizer and scheduler state; InputError naming its ``last.pt`` where the state
+    does not fit this run's parameter groups (a checkpoint of another version's grouping)."""
+    try:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise InputError(
+            f"--resume: the optimizer state does not fit this run's parameter groups ({e}); an earlier "
+            "version wrote it: start a new run with --init from this checkpoint",
+            path=run_dir / "last.pt",
+        ) from None
+
+
 def optimizer_step(
     loss: torch.Tensor,
     params: list[torch.nn.Parameter],

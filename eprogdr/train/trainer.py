@@ -48,6 +48,7 @@ from eprogdr.train.run import (
     check_init_network,
     create_optimizer,
     create_scheduler,
+    load_optimizer_state,
     open_run_dir,
     optimizer_step,
     parameter_groups,
@@ -322,8 +323,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         epro.load_state_dict(ckpt["epropnp"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
+        load_optimizer_state(optimizer, scheduler, ckpt, run_dir)
         run.restore_rng(ckpt, gen)
     ddp = DistributedDataParallel(model) if info.world_size > 1 else model
     objects = object_tensors(geoms, obj_ids, device)
