@@ -143,22 +143,31 @@ def _state(path):
     return ck["step"], ck["model"], ck["optimizer"]["state"]
 
 
-def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny_train_dataset, tmp_path):
+def _four_steps():
+    """The tiny config for 4 phase-1 steps with a checkpoint every 2 and no validation."""
     cfg = load_config(TINY_CONFIG)
-    cfg = dataclasses.replace(
+    return dataclasses.replace(
         cfg, phase1=dataclasses.replace(cfg.phase1, max_steps=4, checkpoint_every=2, val_every=100)
     )
-    train(cfg, tiny_train_dataset, 1, tmp_path / "straight")
 
-    class Killed(Exception):
-        pass
 
+class _Killed(Exception):
+    """Raised from ``on_log`` at step 3: the run dies with its ``last.pt`` at step 2."""
+
+
+def _train_killed_at_step_3(cfg, dataset, run_dir) -> None:
     def kill_at_3(step, total, values):
         if step == 3:
-            raise Killed
+            raise _Killed
 
-    with pytest.raises(Killed):
-        train(cfg, tiny_train_dataset, 1, tmp_path / "killed", on_log=kill_at_3)
+    with pytest.raises(_Killed):
+        train(cfg, dataset, 1, run_dir, on_log=kill_at_3)
+
+
+def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny_train_dataset, tmp_path):
+    cfg = _four_steps()
+    train(cfg, tiny_train_dataset, 1, tmp_path / "straight")
+    _train_killed_at_step_3(cfg, tiny_train_dataset, tmp_path / "killed")
     assert load_checkpoint(tmp_path / "killed" / "last.pt")["step"] == 2
     result = train(cfg, tiny_train_dataset, 1, tmp_path / "killed", resume=True)
     assert result.step == 4
@@ -173,20 +182,8 @@ def test_resume_after_a_kill_continues_at_the_same_step_with_the_same_state(tiny
 
 
 def test_resume_from_an_optimizer_state_of_other_parameter_groups_is_one_line(tiny_train_dataset, tmp_path):
-    cfg = load_config(TINY_CONFIG)
-    cfg = dataclasses.replace(
-        cfg, phase1=dataclasses.replace(cfg.phase1, max_steps=4, checkpoint_every=2, val_every=100)
-    )
-
-    class Killed(Exception):
-        pass
-
-    def kill_at_3(step, total, values):
-        if step == 3:
-            raise Killed
-
-    with pytest.raises(Killed):
-        train(cfg, tiny_train_dataset, 1, tmp_path / "run", on_log=kill_at_3)
+    cfg = _four_steps()
+    _train_killed_at_step_3(cfg, tiny_train_dataset, tmp_path / "run")
     last = tmp_path / "run" / "last.pt"
     ck = load_checkpoint(last)
     # one group where this version makes two: an optimizer state of an earlier grouping

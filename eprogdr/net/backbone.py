@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from eprogdr.errors import InputError
+from eprogdr.net.config import BatchNorm
 from eprogdr.net.weights import IMAGENET, PACKAGED, TIMM_HUB, Normalization
 
 
@@ -73,7 +74,7 @@ def create_backbone(
     pretrained: str | None,
     *,
     load_weights: bool = True,
-    batch_norm: str = "train",
+    batch_norm: BatchNorm = "train",
     field: str = "network",
     **timm_kwargs: Any,
 ) -> nn.Module:
