@@ -50,7 +50,7 @@ from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_d
 from eprogdr.geometry import invert_pose, se3_log
 from eprogdr.metrics.evaluate import evaluate
 from eprogdr.metrics.pose_errors import add, adi, mssd
-from eprogdr.pnp.distribution import hdr_levels
+from eprogdr.pnp.distribution import DistributionOptions, hdr_levels
 
 TARGET_AR_MSSD_MSPD = 0.60
 TARGET_ADD_S = 0.60
@@ -191,6 +191,7 @@ def run(args) -> dict:
             out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])
             hdr.extend(hdr_levels([dists[i] for i in keep], T_true, out2.x3d, out2.x2d, out2.w2d,
                                   batch["K"], n_train_points=est2.n_train_points,
+                                  options=DistributionOptions(solver=est2.solver),
                                   depth_range=est2.depth_range([dets[i] for i in keep], batch["K"])).tolist())
     s1 = evaluate(ds, args.split, p1, progress=False)
     s2 = evaluate(ds, args.split, p2, progress=False)

@@ -1,5 +1,8 @@
-# A/B against configs/demo.yaml (docs/model_card_estimator.md): 192² crops (48² dense maps, a 6 x 6
-# stride-32 feature map) instead of 128² (32², 4 x 4), everything else the demo recipe, the same 1 800
-# steps. About 2.3x the cost of a 128² step on this CPU (9 against about 20 images/s, one thread).
+# A/B against configs/demo.yaml (docs/model_card_estimator.md) at equal training time: 192² crops (48²
+# dense maps, a 6 x 6 stride-32 feature map) instead of 128² (32², 4 x 4), everything else the demo
+# recipe. A 192² step costs about 1.9x a 128² one on this CPU (12.3 against 23.3 images/s, one thread),
+# so the 41 minutes the demo recipe's 1 800 steps take buy about 950 steps here, with the whole schedule
+# (warm-up, flat, cosine from 60 %) fitted to them.
 base: demo.yaml
 network: {input_res: 192, output_res: 48}
+phase1: {max_steps: 950}

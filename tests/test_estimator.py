@@ -13,13 +13,16 @@ from typer.testing import CliRunner
 from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.results import read_results_csv
+from eprogdr.checkpoints.io import load_checkpoint
 from eprogdr.cli import app as eprogdr_app
 from eprogdr.data.crop import inference_crop
 from eprogdr.distribution import PoseDistribution, load_distributions
 from eprogdr.errors import InputError
-from eprogdr.estimator import DEMO, Estimator, EstimatorOptions
+from eprogdr.estimator import DEMO, Estimator, EstimatorOptions, resolve_checkpoint
 from eprogdr.estimator.dataset_predict import ground_truth_detections
 from eprogdr.estimator.depth_refine import depth_refine_translation
+from eprogdr.pnp.config import PnPConfig
+from eprogdr.pnp.distribution import log_density_at
 from eprogdr.render import RenderInstance, render_depth, render_scene
 from eprogdr.sources import DistributionSource
 
@@ -441,3 +444,41 @@ def test_the_temperature_scales_the_covariance_and_keeps_the_mode(dataset):
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(InputError, match="temperature"):
             EstimatorOptions(temperature=bad)
+
+
+def test_the_checkpoints_huber_threshold_is_the_cost_the_samples_follow(dataset, tmp_path):
+    # A checkpoint trained with pnp.relative_delta carries it to inference: the densities of the
+    # samples differ as the cost under that threshold says (here 10⁶: the plain Gaussian cost), not as
+    # EPro-PnP's default 0.1 would.
+    ck = load_checkpoint(resolve_checkpoint(DEMO))
+    assert "pnp" not in ck["config"]  # trained before the option: the default
+    assert Estimator.from_checkpoint(DEMO, device="cpu").pnp == PnPConfig()
+    ck["config"]["pnp"] = {"relative_delta": 1e6}
+    path = tmp_path / "gaussian.pt"
+    torch.save(ck, path)
+    est = Estimator.from_checkpoint(path, device="cpu", options=EstimatorOptions(num_samples=32))
+    assert est.pnp == PnPConfig(relative_delta=1e6)
+    rec, img, dets = _image(dataset)
+    dists = est.predict(img, rec.camera.K, dets)
+    keep = [i for i, d in enumerate(dists) if d is not None]
+    assert keep
+    dets = [dets[i] for i in keep]
+    out, batch, _ = est.forward(img, rec.camera.K, dets)
+    samples = torch.as_tensor(np.stack([dists[i].samples for i in keep], axis=1), dtype=torch.float64)
+    logd = np.stack([dists[i].log_density for i in keep], axis=1)  # (K, B)
+    zero = torch.zeros(len(keep), dtype=torch.float64)
+
+    def relative(a):  # log densities relative to each RoI's first sample: log Ẑ cancels
+        return a - a[:1]
+
+    errors = {}
+    for delta in (1e6, 0.1):
+        f = log_density_at(samples, out.x3d, out.x2d, out.w2d, batch["K"], zero,
+                           n_train_points=est.n_train_points, relative_delta=delta,
+                           depth_range=est.depth_range(dets, batch["K"])).numpy()
+        errors[delta] = float(np.max(np.abs(relative(f) - relative(logd))))
+    assert errors[1e6] < 1e-3 < errors[0.1]
+    ck["config"]["pnp"] = {"relative_delta": 0.0}
+    torch.save(ck, path)
+    with pytest.raises(InputError, match=r"config\.pnp\.relative_delta"):
+        Estimator.from_checkpoint(path, device="cpu")

@@ -312,6 +312,7 @@ def demo_estimator_payload() -> dict:
         ({"obj_ids": [1, 1, 2, 3, 4, 5]}, "obj_ids", "expected a list of distinct integer object ids"),
         ({"config": [1, 2]}, "config", "expected a mapping, got list"),
         ({"config": {"network": {"input_res": "big"}}}, "config.network.input_res", "expected an integer"),
+        ({"config": {"pnp": {"relative_delta": -1}}}, "config.pnp.relative_delta", "expected a number in (0"),
         ({"kind": "teapot"}, "kind", "unknown checkpoint kind 'teapot'"),
     ],
 )

@@ -91,6 +91,8 @@ def test_optimizer_and_head_init_are_checked():
         ("network: {num_regions: 0}", "network.num_regions: expected a positive integer"),
         ("phase1: {optim: {backbone_lr_scale: 0}}", "phase1.optim.backbone_lr_scale: expected a finite"),
         ("phase2: {optim: {backbone_freeze_steps: -1}}", "phase2.optim.backbone_freeze_steps: expected"),
+        ("pnp: {relative_delta: 0}", "pnp.relative_delta: expected a number in (0, 1e+06], got 0"),
+        ("pnp: {relative_delta: .nan}", "pnp.relative_delta: expected a number in (0, 1e+06], got nan"),
         ("phase1: {optim: {lr: 1" + "0" * 400 + "}}", "phase1.optim.lr: expected a finite number"),
     ],
 )

@@ -21,9 +21,12 @@ from eprogdr.checkpoints.io import FORMAT, load_checkpoint, save_checkpoint
 from eprogdr.data.object_geometry import object_geometries
 from eprogdr.data.roi_dataset import RoiDataset
 from eprogdr.errors import InputError
+from eprogdr.estimator import Estimator
 from eprogdr.net.model import EProGDR
+from eprogdr.pnp.config import PnPConfig
 from eprogdr.pnp.layer import EProPnP
 from eprogdr.pnp.pose_vector import matrix_to_yvec
+from eprogdr.pnp.solve import solve_pnp
 from eprogdr.train.config import PHASE1_LOSSES, PHASE2_LOSSES, load_config
 from eprogdr.train.losses import total_loss
 from eprogdr.train.run import (
@@ -193,6 +196,39 @@ def test_resume_from_an_optimizer_state_of_other_parameter_groups_is_one_line(ti
         train(cfg, tiny_train_dataset, 1, tmp_path / "run", resume=True)
     msg = str(e.value)
     assert msg.startswith(f"{last}: --resume: the optimizer state does not fit") and "\n" not in msg, msg
+
+
+def test_phase_2_trains_and_validates_under_the_configs_huber_threshold_and_ships_it(
+    tiny_train_dataset, tiny_checkpoints, tmp_path, monkeypatch
+):
+    import eprogdr.train.trainer as trainer
+
+    cfg = load_config(TINY_CONFIG)
+    cfg = dataclasses.replace(
+        cfg,
+        pnp=PnPConfig(relative_delta=0.4),
+        phase2=dataclasses.replace(cfg.phase2, max_steps=2, val_every=2, checkpoint_every=2),
+    )
+    layers, solves = [], []
+
+    class SpyEProPnP(EProPnP):
+        def __init__(self, options):
+            layers.append(options)
+            super().__init__(options)
+
+    def spy_solve_pnp(*args, options=None, **kwargs):
+        solves.append(options)
+        return solve_pnp(*args, options=options, **kwargs)
+
+    monkeypatch.setattr(trainer, "EProPnP", SpyEProPnP)
+    monkeypatch.setattr(trainer, "solve_pnp", spy_solve_pnp)
+    train(cfg, tiny_train_dataset, 2, tmp_path / "run", init=tiny_checkpoints["phase1"])
+    # the training forward (its LM, RSLM and AMIS share o.lm's threshold) and its inference settings
+    assert [(o.lm.relative_delta, o.inference.solver.lm.relative_delta) for o in layers] == [(0.4, 0.4)]
+    assert solves and {o.lm.relative_delta for o in solves} == {0.4}  # the validation's EPro-PnP mode
+    est = Estimator.from_checkpoint(tmp_path / "run" / "last.pt", device="cpu")
+    assert est.pnp == PnPConfig(relative_delta=0.4) and est.solver.lm.relative_delta == 0.4
+    assert load_config(TINY_CONFIG).pnp == PnPConfig()  # EPro-PnP's 0.1 unless a config says otherwise
 
 
 def test_run_folders_are_not_overwritten_and_resume_needs_a_checkpoint(tiny_train_dataset, tmp_path):

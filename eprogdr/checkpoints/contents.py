@@ -2,7 +2,8 @@
 
 A crafted or damaged file (``model`` a tensor, ``n_train_points`` NaN, ``obj_ids`` strings, a detector
 checkpoint where an estimator is expected) is one InputError naming the file and the field. Inference
-reads only the parts of the training config it needs (``network`` and, for the estimator, ``data.pad``)
+reads only the parts of the training config it needs (``network`` and, for the estimator, ``data.pad`` and
+``pnp``, the cost its distributions are sampled under; a checkpoint without it was trained at the default)
 through the generic loader (``eprogdr.config_io``): no import of the training package, and the weights
 always come from the checkpoint (``pretrained`` only tells which input normalisation they were trained
 with; no model hub or weights file is ever read when a trained checkpoint is loaded).
@@ -24,6 +25,7 @@ from eprogdr.config_io import build_config
 from eprogdr.data.config import RoiDataConfig
 from eprogdr.errors import InputError
 from eprogdr.net.config import NetworkConfig
+from eprogdr.pnp.config import PnPConfig
 
 MAX_OBJECTS = 100_000
 
@@ -35,6 +37,7 @@ class EstimatorCheckpoint:
     path: Path
     network: NetworkConfig
     pad: float
+    pnp: PnPConfig
     obj_ids: tuple[int, ...]
     n_train_points: int
     state: dict[str, torch.Tensor]
@@ -66,6 +69,7 @@ def read_estimator_checkpoint(path: str | Path) -> EstimatorCheckpoint:
     config = _mapping(ckpt, "config", path)
     network = _section(NetworkConfig, config, "network", path)
     data = _section(RoiDataConfig, config, "data", path)
+    pnp = _section(PnPConfig, config, "pnp", path)
     n_train = _field(ckpt, "n_train_points", path)
     if (
         isinstance(n_train, bool)
@@ -79,6 +83,7 @@ def read_estimator_checkpoint(path: str | Path) -> EstimatorCheckpoint:
         path=path,
         network=network,
         pad=data.pad,
+        pnp=pnp,
         obj_ids=obj_ids_of(ckpt, path),
         n_train_points=int(n_train),
         state=check_state_dict(_field(ckpt, "model", path), path),

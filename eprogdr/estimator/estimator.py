@@ -41,6 +41,7 @@ from eprogdr.errors import InputError
 from eprogdr.estimator.depth_refine import depth_refine_translation
 from eprogdr.geometry import check_intrinsics
 from eprogdr.net.model import EProGDR, NetworkOutput
+from eprogdr.pnp.config import PnPConfig, solver_options
 from eprogdr.pnp.distribution import (
     DepthPrior,
     DepthRange,
@@ -135,7 +136,9 @@ class Estimator:
         options: EstimatorOptions,
         device: torch.device,
         models: Mapping[int, ObjectModel] | None = None,
+        pnp: PnPConfig = PnPConfig(),
     ):
+        """pnp: the EPro-PnP cost the network was trained under (the checkpoint's; ``PnPConfig``)."""
         device = resolve_device(device)
         self.model = model.eval().to(device)
         self.obj_ids = tuple(int(o) for o in obj_ids)
@@ -145,6 +148,8 @@ class Estimator:
         self.options = options
         self.device = device
         self.models = dict(models) if models is not None else None
+        self.pnp = pnp
+        self.solver = solver_options(pnp)
 
     @classmethod
     def from_checkpoint(
@@ -182,6 +187,7 @@ class Estimator:
             options or EstimatorOptions(),
             device,
             models,
+            ck.pnp,
         )
 
     # ------------------------------------------------------------------------------------------ checks
@@ -363,7 +369,9 @@ class Estimator:
         # Filtered correspondences only choose the start; a RoI whose mask keeps too few points falls back
         # to the Patch-PnP pose there (EPnP on all points still competes inside pose_distribution).
         net_cands = T_net[None] if o.use_patch_pnp else None
-        init = solve_pnp(out.x3d, out.x2d, w_init, batch["K"], candidates=net_cands).T_cam_obj
+        init = solve_pnp(
+            out.x3d, out.x2d, w_init, batch["K"], options=self.solver, candidates=net_cands
+        ).T_cam_obj
         cands = init[None] if net_cands is None else torch.cat([init[None], net_cands])
         gen = torch.Generator(device=self.device).manual_seed(o.seed)
         depth_range = self.depth_range(detections, batch["K"])
@@ -381,7 +389,7 @@ class Estimator:
             bboxes=np.array([d.bbox for d in detections]),
             n_train_points=self.n_train_points,
             generator=gen,
-            options=DistributionOptions(on_invalid="none"),
+            options=DistributionOptions(solver=self.solver, on_invalid="none"),
             candidates=cands,
             depth_prior=prior,
             depth_range=depth_range,
@@ -408,7 +416,13 @@ class Estimator:
         by GDRNPP's refinement against the depth image; σ = inf where it measured nothing."""
         o, R = self.options, self.model.config.output_res
         sol = posterior_mode(
-            out.x3d, out.x2d, out.w2d, batch["K"], n_train_points=self.n_train_points, candidates=cands
+            out.x3d,
+            out.x2d,
+            out.w2d,
+            batch["K"],
+            n_train_points=self.n_train_points,
+            candidates=cands,
+            options=DistributionOptions(solver=self.solver),
         )
         modes = sol.T_cam_obj.double().cpu().numpy()
         z, sigma = modes[:, 2, 3].copy(), np.full(len(detections), np.inf)

@@ -36,6 +36,7 @@ from eprogdr.config_io import (
 from eprogdr.data.config import RoiDataConfig
 from eprogdr.errors import InputError
 from eprogdr.net.config import NetworkConfig
+from eprogdr.pnp.config import PnPConfig
 
 Phase = Literal[1, 2]
 MAX_MODEL_POINTS = 100_000
@@ -114,6 +115,8 @@ class PhaseConfig:
 class TrainConfig:
     """A training run.
 
+    pnp: EPro-PnP's cost (:class:`~eprogdr.pnp.config.PnPConfig`: its Huber threshold), which phase 2
+    trains under and the checkpoint carries to inference (phase 1 does not use it).
     val_scenes: the last ``val_scenes`` scene ids of the split are held out for validation (disjoint
     scenes; at least 1); val_max_rois caps the validation RoIs. num_workers: data-loader processes (0: in
     the training process). threads: torch intra-op threads per process (0: torch's default).
@@ -126,6 +129,7 @@ class TrainConfig:
 
     network: NetworkConfig = NetworkConfig()
     data: RoiDataConfig = RoiDataConfig()
+    pnp: PnPConfig = PnPConfig()
     phase1: PhaseConfig = PhaseConfig()
     phase2: PhaseConfig = PhaseConfig(
         batch_size=72, max_steps=4000, optim=OptimConfig(warmup_steps=400), losses=PHASE2_LOSSES

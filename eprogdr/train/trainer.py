@@ -35,7 +35,8 @@ from eprogdr.data.roi_dataset import RoiDataset
 from eprogdr.errors import InputError
 from eprogdr.metrics.pose_errors import add, adi
 from eprogdr.net.model import EProGDR, NetworkOutput
-from eprogdr.pnp.layer import EProPnP, EProPnPOptions
+from eprogdr.pnp.config import layer_options, solver_options
+from eprogdr.pnp.layer import EProPnP
 from eprogdr.pnp.pose_vector import matrix_to_yvec
 from eprogdr.pnp.solve import solve_pnp
 from eprogdr.train.config import PhaseConfig, TrainConfig, config_from_mapping, config_to_dict
@@ -173,7 +174,9 @@ def validate(
         if phase == 1:
             T = T_net
         else:
-            T = solve_pnp(out.x3d, out.x2d, out.w2d, batch["K"], candidates=T_net).T_cam_obj
+            T = solve_pnp(
+                out.x3d, out.x2d, out.w2d, batch["K"], candidates=T_net, options=solver_options(config.pnp)
+            ).T_cam_obj
         T_est.append(T.double().cpu().numpy())
         T_gt.append(batch["T_cam_obj"].double().cpu().numpy())
         ids.append(batch["obj_id"].cpu().numpy())
@@ -305,7 +308,7 @@ def _train(config, dataset_dir, phase, run_dir, init, resume, on_log, info: Dist
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     set_trainable(model, phase)
-    epro = EProPnP(EProPnPOptions()).to(device)
+    epro = EProPnP(layer_options(config.pnp)).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     # The module, not its parameters: *decoupled* weight decay, and none on norms, biases and ConvNeXt's
     # layer scales (timm's 1-D parameter groups): coupled L2 at 0.01 drove every layer scale of a
