@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.bop.detections import Detection
 from eprogdr.bop.results import read_results_csv
-from eprogdr.checkpoints.io import load_checkpoint
+from eprogdr.checkpoints.io import load_checkpoint, save_checkpoint
 from eprogdr.cli import app as eprogdr_app
 from eprogdr.data.crop import inference_crop
 from eprogdr.distribution import PoseDistribution, load_distributions
@@ -455,7 +455,7 @@ def test_the_checkpoints_huber_threshold_is_the_cost_the_samples_follow(dataset,
     assert Estimator.from_checkpoint(DEMO, device="cpu").pnp == PnPConfig()
     ck["config"]["pnp"] = {"relative_delta": 1e6}
     path = tmp_path / "gaussian.pt"
-    torch.save(ck, path)
+    save_checkpoint(path, ck)
     est = Estimator.from_checkpoint(path, device="cpu", options=EstimatorOptions(num_samples=32))
     assert est.pnp == PnPConfig(relative_delta=1e6)
     rec, img, dets = _image(dataset)
@@ -479,6 +479,6 @@ def test_the_checkpoints_huber_threshold_is_the_cost_the_samples_follow(dataset,
         errors[delta] = float(np.max(np.abs(relative(f) - relative(logd))))
     assert errors[1e6] < 1e-3 < errors[0.1]
     ck["config"]["pnp"] = {"relative_delta": 0.0}
-    torch.save(ck, path)
+    save_checkpoint(path, ck)
     with pytest.raises(InputError, match=r"config\.pnp\.relative_delta"):
         Estimator.from_checkpoint(path, device="cpu")

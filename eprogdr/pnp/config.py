@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from eprogdr.errors import InputError
 from eprogdr.pnp.layer import EProPnPOptions
+from eprogdr.pnp.levenberg_marquardt import LMOptions
 from eprogdr.pnp.solve import SolverOptions
 
 MAX_RELATIVE_DELTA = 1e6
@@ -36,14 +37,17 @@ class PnPConfig:
             )
 
 
+def _lm_options(config: PnPConfig, base: LMOptions) -> LMOptions:
+    return dataclasses.replace(base, relative_delta=config.relative_delta)
+
+
 def solver_options(config: PnPConfig, base: SolverOptions = SolverOptions()) -> SolverOptions:
     """``base`` with the config's cost: the mode and the samples of ``pose_distribution`` use it."""
-    return dataclasses.replace(base, lm=dataclasses.replace(base.lm, relative_delta=config.relative_delta))
+    return dataclasses.replace(base, lm=_lm_options(config, base.lm))
 
 
 def layer_options(config: PnPConfig, base: EProPnPOptions = EProPnPOptions()) -> EProPnPOptions:
     """``base`` (EPro-PnP's training settings) with the config's cost in its training solve and sampler
     and in its inference settings."""
     inference = dataclasses.replace(base.inference, solver=solver_options(config, base.inference.solver))
-    lm = dataclasses.replace(base.lm, relative_delta=config.relative_delta)
-    return dataclasses.replace(base, lm=lm, inference=inference)
+    return dataclasses.replace(base, lm=_lm_options(config, base.lm), inference=inference)

@@ -158,6 +158,7 @@ def validate(
     dense = dataclasses.replace(
         cfg.losses, point_matching=0, centroid=0, z=0, kl=0, rotation=0, translation=0
     )
+    solver = solver_options(config.pnp)
     sums: dict[str, float] = {}
     n = 0
     T_est, T_gt, ids = [], [], []
@@ -174,9 +175,7 @@ def validate(
         if phase == 1:
             T = T_net
         else:
-            T = solve_pnp(
-                out.x3d, out.x2d, out.w2d, batch["K"], candidates=T_net, options=solver_options(config.pnp)
-            ).T_cam_obj
+            T = solve_pnp(out.x3d, out.x2d, out.w2d, batch["K"], candidates=T_net, options=solver).T_cam_obj
         T_est.append(T.double().cpu().numpy())
         T_gt.append(batch["T_cam_obj"].double().cpu().numpy())
         ids.append(batch["obj_id"].cpu().numpy())
