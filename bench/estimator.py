@@ -3,7 +3,7 @@ the calibration of the phase-2 distributions, training and inference speed. One 
 
     .venv/bin/python bench/estimator.py --dataset HELDOUT --phase1 RUN1/best.pt --phase2 RUN2/best.pt|demo
                                         [--split test] [--num-samples 512] [--threads 2] [--json OUT]
-                                        [--temperature 1.0]
+                                        [--temperature T]
 
 - Boxes: ground truth (each instance with visib_fract >= 0.1, amodal box clipped to the image), so the
   scores measure the pose estimator alone. Scores: ``eprogdr.metrics.evaluate`` (BOP19 AR, AR_VSD/MSSD/
@@ -22,7 +22,8 @@ the calibration of the phase-2 distributions, training and inference speed. One 
 - Rotations (RGB only and RGB-D), medians over detections, up to symmetry: the mode's error against
   the median error its Laplace covariance predicts and the samples' weighted median angle from the
   mode, and the share of right modes inside the 90 % ellipsoid: whether the core or the samples are
-  off when the confidence is. ``--temperature`` runs phase 2 at another ``EstimatorOptions.temperature``.
+  off when the confidence is. Phase 2 runs at its checkpoint's temperatures (``eprogdr calibrate``);
+  ``--temperature`` overrides them (``EstimatorOptions.temperature``).
 - Speed: training images/s per phase (recorded in each checkpoint); inference ms per RoI of
   ``Estimator.predict`` (crops, network, initial pose, LM, ``--num-samples`` AMIS samples), image loading
   excluded, at ``--threads`` torch threads.
@@ -47,9 +48,17 @@ from eprogdr.bop.symmetry import symmetry_transforms
 from eprogdr.checkpoints.io import load_checkpoint
 from eprogdr.estimator import Estimator, EstimatorOptions, resolve_checkpoint
 from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_detections
-from eprogdr.geometry import invert_pose, se3_log
+from eprogdr.metrics.calibration import (
+    ConfidenceSet,
+    closest_symmetric,
+    confidence_sets,
+    ellipsoid_distance2,
+    expected_calibration_error,
+    mode_confidence,
+    mode_correct,
+)
 from eprogdr.metrics.evaluate import evaluate
-from eprogdr.metrics.pose_errors import add, adi, mssd
+from eprogdr.metrics.pose_errors import add, adi
 from eprogdr.pnp.distribution import DistributionOptions, hdr_levels
 
 TARGET_AR_MSSD_MSPD = 0.60
@@ -58,24 +67,7 @@ TARGET_PHASE2_GAIN = 0.02
 TARGET_ECE = 0.10
 TARGET_ELLIPSOID_90 = (0.75, 0.98)
 TARGET_MS_PER_ROI = 30.0
-ECE_BINS = 10
 MAXWELL_MEDIAN = 1.5382
-
-
-def _closest_symmetric(T_ref: np.ndarray, T_gt: np.ndarray, syms: np.ndarray) -> np.ndarray:
-    cand = T_gt[None] @ syms
-    return cand[int(np.argmax(np.einsum("ij,sij->s", T_ref[:3, :3], cand[:, :3, :3])))]
-
-
-def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = ECE_BINS) -> float:
-    """Σ_b n_b / n · |mean confidence − accuracy| over ``bins`` equal-width confidence bins."""
-    idx = np.minimum((np.asarray(confidence) * bins).astype(int), bins - 1)
-    err = 0.0
-    for b in range(bins):
-        m = idx == b
-        if m.any():
-            err += m.mean() * abs(float(np.mean(confidence[m])) - float(np.mean(correct[m])))
-    return err
 
 
 def _rotation_deg(R_a: np.ndarray, R_b: np.ndarray, syms: np.ndarray) -> np.ndarray:
@@ -84,11 +76,11 @@ def _rotation_deg(R_a: np.ndarray, R_b: np.ndarray, syms: np.ndarray) -> np.ndar
     return np.degrees(np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))
 
 
-def _depth_and_confidence(dist, T_gt, pts, syms, diameter) -> dict:
+def _depth_and_confidence(dist, T_gt, geom: ConfidenceSet) -> dict:
     """Per detection: the mode's own confidence and correctness, where its weight lies in depth, and the
     rotation error against the spread of the Laplace core and of the samples."""
     w, z = np.exp(dist.log_weights), dist.samples[:, 2, 3]
-    near = mssd(dist.samples, dist.mode, pts, syms) < 0.1 * diameter
+    syms = geom.symmetries
     dev = _rotation_deg(dist.mode[:3, :3], dist.samples[:, :3, :3], syms)
     order_dev = np.argsort(dev)
     order = np.argsort(z)
@@ -96,8 +88,8 @@ def _depth_and_confidence(dist, T_gt, pts, syms, diameter) -> dict:
     spread = float(np.sqrt(np.sum(w * (z - np.sum(w * z)) ** 2)))
     heavy = dist.samples[int(np.argmax(w))]
     return {
-        "confidence": float(np.sum(w[near])),
-        "correct": bool(mssd(dist.mode, T_gt, pts, syms) < 0.1 * diameter),
+        "confidence": mode_confidence(dist.samples, dist.log_weights, dist.mode, geom),
+        "correct": mode_correct(dist.mode, T_gt, geom),
         "w_behind": float(np.sum(w[z <= 0])),
         "w_far": float(np.sum(w[z > 3.0])),
         "heavy_dist": float(np.linalg.norm(heavy[:3, 3] - dist.mode[:3, 3])),
@@ -136,8 +128,7 @@ def run(args) -> dict:
     eval_pts = {o: m.vertices[:: max(len(m.vertices) // 2000, 1)] for o, m in ds.eval_models().items()}
     syms = {o: symmetry_transforms(m) for o, m in models.items()}
     # the confidence's MSSD between 512 samples and the mode: a coarser symmetry set and fewer points
-    conf_syms = {o: symmetry_transforms(m, n_continuous=36) for o, m in models.items()}
-    conf_pts = {o: p[:: max(len(p) // 300, 1)] for o, p in eval_pts.items()}
+    geoms = confidence_sets(models, ds.eval_models())
     depth_rows: dict[str, list[dict]] = {"rgb": [], "rgbd": []}
     p2d = []
     opts = EstimatorOptions(num_samples=args.num_samples)
@@ -177,18 +168,16 @@ def run(args) -> dict:
                 if dist is None:
                     continue
                 o = gts[i].obj_id
-                row = _depth_and_confidence(dist, gts[i].T_cam_obj, conf_pts[o], conf_syms[o],
-                                            models[o].diameter)
+                row = _depth_and_confidence(dist, gts[i].T_cam_obj, geoms[o])
                 # the ground truth's symmetric member nearest the mode, in its Laplace ellipsoid or not
-                row["T_true"] = Tg = _closest_symmetric(dist.mode, gts[i].T_cam_obj, syms[o])
-                xi = se3_log(invert_pose(dist.mode) @ Tg)
-                row["ell"] = float(xi @ np.linalg.solve(dist.covariance, xi))
+                row["T_true"] = Tg = closest_symmetric(dist.mode, gts[i].T_cam_obj, syms[o])
+                row["ell"] = ellipsoid_distance2(dist.mode, dist.covariance, gts[i].T_cam_obj, geoms[o])
                 err_fn = adi if len(syms[o]) > 1 else add
                 row["right"] = float(err_fn(dist.mode, Tg, eval_pts[o])) < 0.1 * models[o].diameter
                 depth_rows[name].append(row)
         if keep:
             T_true = np.stack([r["T_true"] for r in depth_rows["rgb"][-len(keep):]])  # this image's, in order
-            out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])
+            out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])  # RGB's temperature
             hdr.extend(hdr_levels([dists[i] for i in keep], T_true, out2.x3d, out2.x2d, out2.w2d,
                                   batch["K"], n_train_points=est2.n_train_points,
                                   options=DistributionOptions(solver=est2.solver),
@@ -219,7 +208,8 @@ def run(args) -> dict:
         "ms_per_roi": 1000.0 * seconds / max(n_rois, 1), "rois": n_rois, "threads": args.threads,
     }
     return {"phase1": s1, "phase2": s2, "phase2_rgbd": s2d, "calibration": calib, "speed": speed,
-            "depth": {k: _summary(v) for k, v in depth_rows.items()}, "temperature": args.temperature}
+            "depth": {k: _summary(v) for k, v in depth_rows.items()},
+            "temperature": {"rgb": est2.temperature(False), "rgbd": est2.temperature(True)}}
 
 
 def _row(r) -> dict:
@@ -265,7 +255,7 @@ def report(res: dict, console: Console) -> dict:
                        f"{d['heavy_dist_median']:.3f}", f"{d['median_agrees']:.3f}")
     console.print(t4)
     t5 = Table(title="phase-2 rotations: the Laplace core against the samples "
-               f"(temperature {res['temperature']})")
+               f"(temperature RGB {res['temperature']['rgb']:g}, RGB-D {res['temperature']['rgbd']:g})")
     t5.caption = ("medians over detections, degrees, up to symmetry: the mode's error; the median error the "
                   "Laplace covariance predicts (1.538 σ per axis); the samples' weighted median angle from "
                   "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d) inside it")
@@ -316,8 +306,9 @@ def main() -> None:
     p.add_argument("--phase2", required=True, help="phase-2 checkpoint, or 'demo'")
     p.add_argument("--num-samples", type=int, default=512)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--temperature", type=float, default=1.0,
-                   help="phase 2's EstimatorOptions.temperature (1: the trained distribution)")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="phase 2's EstimatorOptions.temperature (default: the checkpoint's, from "
+                        "`eprogdr calibrate`; 1: the distribution the KL loss trained)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = p.parse_args()
     console = Console()

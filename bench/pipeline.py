@@ -18,7 +18,8 @@ measure), of the single views (each distribution's mode in its own image) and of
 ``results.csv`` rows (``scene_to_pose_estimates``).
 
 ``--cache DIR`` keeps each (estimator file, box source, depth, scene)'s detections' distributions as a
-distribution file, keyed by the sha256 of the estimator (and detector) checkpoint, so re-running the
+distribution file, keyed by the sha256 of the estimator (and detector) checkpoint and of the scene's
+``scene_camera.json`` (another held-out split's scene 0 is another scene), so re-running the
 fusion after a change to ``sceneopt`` does not re-run the network, and a new checkpoint is estimated
 afresh. Targets (the fusion floor): fused AR >= single-view AR - 0.005 in every cell, on both measures; no
 5-view scene with unknown cameras over 30 s (the worst is printed); detector recall >= 0.90; a 5-view
@@ -98,7 +99,9 @@ def scene_distributions(source, depth, sid, images, est, det, models, args, key)
     """(distributions, boxes, detect s, estimate s) of one scene, from the cache when it has them."""
     cached = None
     if args.cache is not None:
-        cached = args.cache / f"{key}_{source}_depth-{depth}_scene{sid:06d}"
+        # the scene's own camera file in the key: scene 0 of another split or dataset is another scene
+        scene_key = _sha(args.dataset / args.split / f"{sid:06d}" / "scene_camera.json")
+        cached = args.cache / f"{key}_{source}_depth-{depth}_scene{sid:06d}-{scene_key}"
         if (cached / "distributions.npz").is_file():
             meta = json.loads((cached / "meta.json").read_text())
             return load_distributions(cached / "distributions.npz"), meta["boxes"], *meta["seconds"]

@@ -15,6 +15,10 @@ phase1:
   patience: 0
   checkpoint_every: 50
   log_every: 10
+# EPro-PnP's Huber threshold at 4x its 0.1 (docs/model_card_estimator.md, configs/ab_huber01.yaml): the
+# samples then agree with the Laplace core, and one temperature (eprogdr calibrate) calibrates both.
+# Phase 1 (Patch-PnP) does not use it.
+pnp: {relative_delta: 0.4}
 # Phase 2: 800 steps (200 left the distributions too broad and the validation ADD(-S) still rising).
 phase2:
   optimizer: adamw

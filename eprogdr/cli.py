@@ -1,4 +1,5 @@
-"""The ``eprogdr`` command line: ``synth``, ``eval``, ``gt-results``, ``train``, ``predict``, ``export``."""
+"""The ``eprogdr`` command line: ``synth``, ``eval``, ``gt-results``, ``train``, ``predict``, ``export``,
+``calibrate``, ``train-detector``, ``detect``."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import typer
 from eprogdr import __version__
 from eprogdr.cli_support import version_option
 from eprogdr.detector.cli import detect_command, train_detector_command
-from eprogdr.estimator.cli import export_command, predict_command
+from eprogdr.estimator.cli import calibrate_command, export_command, predict_command
 from eprogdr.metrics.cli import eval_command, gt_results_command
 from eprogdr.synth.cli import synth_command
 from eprogdr.train.cli import train_command
@@ -30,6 +31,7 @@ app.command("predict")(predict_command)
 app.command("train-detector")(train_detector_command)
 app.command("detect")(detect_command)
 app.command("export")(export_command)
+app.command("calibrate")(calibrate_command)
 
 if __name__ == "__main__":
     app()

@@ -44,6 +44,26 @@ def cli_errors(out: Path | None = None) -> Iterator[None]:
         raise _exit(write_error(err, out)) from None
 
 
+def parse_ids(text: str, field: str) -> tuple[int, ...]:
+    """Comma-separated integer ids (``"1,3,6"``); InputError naming the option ``field``."""
+    return _parse_list(text, field, int, "integer ids like '1,3,6'", "id")
+
+
+def parse_numbers(text: str, field: str) -> tuple[float, ...]:
+    """Comma-separated numbers (``"0.3,0.5,1"``); InputError naming the option ``field``."""
+    return _parse_list(text, field, float, "numbers like '0.3,0.5,1'", "number")
+
+
+def _parse_list(text: str, field: str, convert: Callable[[str], R], what: str, one: str) -> tuple[R, ...]:
+    try:
+        values = tuple(convert(p) for p in text.replace(" ", "").split(",") if p)
+    except ValueError:
+        raise InputError(f"expected comma-separated {what}, got {text!r}", field=field) from None
+    if not values:
+        raise InputError(f"expected at least one {one}, got {text!r}", field=field)
+    return values
+
+
 def _exit(err: InputError) -> typer.Exit:
     Console(stderr=True).print(
         f"error: {err}", style="bold red", markup=False, highlight=False, soft_wrap=True

@@ -42,12 +42,12 @@ def test_one_spelling_per_concept():
     assert "--estimator" in seen[("eprogdr", "predict")] and "--detector" in seen[("eprogdr", "detect")]
     checkpoint = sorted(k for k, v in seen.items() if "--checkpoint" in v)
     assert checkpoint == [("eprogdr", "export")]  # the one command that takes either kind
-    # --cameras auto wherever cameras are chosen; depth on by default in both estimating commands.
+    # --cameras auto wherever cameras are chosen; depth on by default in the estimating commands.
     for key in (("sceneopt", "run"), ("sceneopt", "optimize")):
         cmd = dict(((a, c), x) for a, c, x in _commands())[key]
         cams = next(p for p in cmd.params if "--cameras" in getattr(p, "opts", ()))
         assert cams.default == "auto", key
-    for key in (("sceneopt", "run"), ("eprogdr", "predict")):
+    for key in (("sceneopt", "run"), ("eprogdr", "predict"), ("eprogdr", "calibrate")):
         cmd = dict(((a, c), x) for a, c, x in _commands())[key]
         assert next(p for p in cmd.params if p.name == "depth").default is True, key
 

@@ -38,6 +38,7 @@ def test_the_block_is_the_whole_chain():
         ["eprogdr", "train-detector"],
         ["eprogdr", "train"],
         ["eprogdr", "train"],
+        ["eprogdr", "calibrate"],
         ["sceneopt", "run"],
     ]
 

@@ -451,8 +451,7 @@ def test_the_checkpoints_huber_threshold_is_the_cost_the_samples_follow(dataset,
     # samples differ as the cost under that threshold says (here 10⁶: the plain Gaussian cost), not as
     # EPro-PnP's default 0.1 would.
     ck = load_checkpoint(resolve_checkpoint(DEMO))
-    assert "pnp" not in ck["config"]  # trained before the option: the default
-    assert Estimator.from_checkpoint(DEMO, device="cpu").pnp == PnPConfig()
+    assert Estimator.from_checkpoint(DEMO, device="cpu").pnp == PnPConfig(**ck["config"]["pnp"])
     ck["config"]["pnp"] = {"relative_delta": 1e6}
     path = tmp_path / "gaussian.pt"
     save_checkpoint(path, ck)

@@ -39,6 +39,7 @@ def test_the_block_is_found():
         ["eprogdr", "train"],
         ["eprogdr", "train"],
         ["eprogdr", "export"],
+        ["eprogdr", "calibrate"],
         ["eprogdr", "predict"],
         ["sceneopt", "run"],
         ["sceneopt", "live"],

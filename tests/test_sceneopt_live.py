@@ -69,9 +69,13 @@ def setup(full_size_scene_dir):
     # The shipped demo estimator: the tiny dataset's objects are demo objects, and the tiny trained
     # checkpoints give poses too rough (σ ~ 0.1 m) for any association to be unambiguous, so the
     # batch and the live front-ends would differ by tie-breaks, not by their fusion.
+    # Its distributions untempered (T = 1, broader than its calibrated RGB-D temperature): with the
+    # calibrated ones one box's first view lies just beyond the batch front-end's attach threshold
+    # while the live one joins it, a tie-break of the two associations, not of the fusion.
     images = load_image_set(full_size_scene_dir)
     models, _ = resolve_models(None, images, [])
-    est = Estimator.from_checkpoint("demo", options=EstimatorOptions(num_samples=32), models=models)
+    opts = EstimatorOptions(num_samples=32, temperature=1.0)
+    est = Estimator.from_checkpoint("demo", options=opts, models=models)
     return images, models, _Cached(est)
 
 

@@ -222,6 +222,7 @@ phase1:
   patience: 0
   checkpoint_every: 50
   log_every: 10
+pnp: {relative_delta: 0.4}
 phase2:
   optimizer: adamw
   batch_size: 32
@@ -239,7 +240,8 @@ num_model_points: 1000
 channels_last: true
 """
 """configs/demo_random_init.yaml as it was, a copy of demo.yaml, before it named demo.yaml its base (with
-demo.yaml's phase 2 as it is now: 800 steps)."""
+demo.yaml's phase 2 as it is now: 800 steps under a Huber threshold of 0.4; the A/B ran phase 1 only, which
+neither changes)."""
 
 
 def test_demo_random_init_inherits_demo_and_resolves_to_what_it_was(tmp_path):

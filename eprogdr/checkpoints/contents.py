@@ -3,7 +3,8 @@
 A crafted or damaged file (``model`` a tensor, ``n_train_points`` NaN, ``obj_ids`` strings, a detector
 checkpoint where an estimator is expected) is one InputError naming the file and the field. Inference
 reads only the parts of the training config it needs (``network`` and, for the estimator, ``data.pad`` and
-``pnp``, the cost its distributions are sampled under; a checkpoint without it was trained at the default)
+``pnp``, the cost its distributions are sampled under; a checkpoint without it was trained at the default),
+and for the estimator its ``calibration`` (the temperatures ``eprogdr calibrate`` fitted; none: 1)
 through the generic loader (``eprogdr.config_io``): no import of the training package, and the weights
 always come from the checkpoint (``pretrained`` only tells which input normalisation they were trained
 with; no model hub or weights file is ever read when a trained checkpoint is loaded).
@@ -24,6 +25,7 @@ from eprogdr.checkpoints.io import check_state_dict, checkpoint_kind, load_check
 from eprogdr.config_io import build_config
 from eprogdr.data.config import RoiDataConfig
 from eprogdr.errors import InputError
+from eprogdr.estimator.temperature import Calibration
 from eprogdr.net.config import NetworkConfig
 from eprogdr.pnp.config import PnPConfig
 
@@ -38,6 +40,7 @@ class EstimatorCheckpoint:
     network: NetworkConfig
     pad: float
     pnp: PnPConfig
+    calibration: Calibration
     obj_ids: tuple[int, ...]
     n_train_points: int
     state: dict[str, torch.Tensor]
@@ -70,6 +73,7 @@ def read_estimator_checkpoint(path: str | Path) -> EstimatorCheckpoint:
     network = _section(NetworkConfig, config, "network", path)
     data = _section(RoiDataConfig, config, "data", path)
     pnp = _section(PnPConfig, config, "pnp", path)
+    calibration = _section(Calibration, ckpt, "calibration", path, prefix="")
     n_train = _field(ckpt, "n_train_points", path)
     if (
         isinstance(n_train, bool)
@@ -84,6 +88,7 @@ def read_estimator_checkpoint(path: str | Path) -> EstimatorCheckpoint:
         network=network,
         pad=data.pad,
         pnp=pnp,
+        calibration=calibration,
         obj_ids=obj_ids_of(ckpt, path),
         n_train_points=int(n_train),
         state=check_state_dict(_field(ckpt, "model", path), path),
@@ -138,12 +143,12 @@ def _mapping(ckpt: Mapping[str, Any], name: str, path: Path) -> Mapping[str, Any
     return value
 
 
-def _section(cls: type, config: Mapping[str, Any], name: str, path: Path):
+def _section(cls: type, config: Mapping[str, Any], name: str, path: Path, prefix: str = "config."):
     value = config.get(name, {})
     try:
         return build_config(cls, value)
     except InputError as e:
-        where = f"config.{name}" + (f".{e.field}" if e.field else "")
+        where = f"{prefix}{name}" + (f".{e.field}" if e.field else "")
         raise InputError(f"invalid ({e.detail})", path=path, field=where) from None
 
 

@@ -46,6 +46,7 @@ EXPORT_FIELDS: dict[str, tuple[str, ...]] = {
         "best",
         "train_images_per_s",
         "train_seconds",
+        "calibration",
     ),
     DETECTOR: ("config", "obj_ids", "step", "best", "train_seconds", "train_images_per_s"),
 }

@@ -11,7 +11,7 @@ from rich.console import Console
 from eprogdr.bop.dataset import BopDataset
 from eprogdr.bop.detections import read_detections_json
 from eprogdr.bop.results import write_results_csv
-from eprogdr.cli_support import cli_errors, deprecated, progress_bar
+from eprogdr.cli_support import cli_errors, deprecated, parse_ids, parse_numbers, progress_bar
 from eprogdr.distribution import save_distributions
 from eprogdr.errors import InputError
 from eprogdr.output_paths import check_output
@@ -145,3 +145,121 @@ def export_command(
         check_output(out, inputs={"--checkpoint": checkpoint}, overwrite=overwrite)
         kind = export_checkpoint(checkpoint, out, half=not full_precision)
     Console().print(f"{out} ({kind}, {out.stat().st_size / 2**20:.1f} MiB)", markup=False, highlight=False)
+
+
+def calibrate_command(
+    estimator: str = typer.Option(
+        ..., "--estimator", help="Estimator checkpoint (a run's best.pt or an exported copy), or 'demo'."
+    ),
+    dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder holding the validation scenes."),
+    split: str | None = typer.Option(
+        None,
+        "--split",
+        help="Split folder of the validation scenes (default: the checkpoint's training split).",
+    ),
+    scenes: str | None = typer.Option(
+        None,
+        "--scenes",
+        help="Validation scenes that training did not use, comma-separated (default: the ones its training "
+        "validated on, the last val_scenes of the split).",
+    ),
+    temperatures: str | None = typer.Option(
+        None, "--temperatures", help="The temperature grid, comma-separated (default 0.15 ... 1)."
+    ),
+    depth: bool = typer.Option(
+        True,
+        "--depth/--no-depth",
+        help="Also fit the RGB-D temperature on the depth images (without: RGB-D keeps the checkpoint's).",
+        metavar="",
+    ),
+    samples: int = typer.Option(512, "--samples", help="Pose samples per detection (AMIS)."),
+    out: Path = typer.Option(..., "--out", help="Calibrated checkpoint to write (.pt)."),
+    device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if available)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file.", metavar=""),
+) -> None:
+    """Fit the estimator's temperatures (RGB-only and RGB-D) on validation scenes and write a copy of the
+    checkpoint that carries them."""
+    from dataclasses import replace
+
+    from rich.table import Table
+
+    from eprogdr.estimator.calibrate import (
+        DEFAULT_TEMPERATURES,
+        ELLIPSOID_FLOOR,
+        check_scenes,
+        check_temperatures,
+        checkpoint_validation_scenes,
+        score_temperatures,
+        write_calibrated,
+    )
+    from eprogdr.estimator.estimator import Estimator, EstimatorOptions, resolve_checkpoint
+
+    console = Console()
+    with cli_errors(out):
+        src = resolve_checkpoint(estimator)
+        check_output(out, inputs={"--estimator": src}, dataset=dataset, overwrite=overwrite)
+        grid = DEFAULT_TEMPERATURES if temperatures is None else parse_numbers(temperatures, "--temperatures")
+        grid = check_temperatures(grid, "--temperatures")
+        ds = BopDataset(dataset)
+        if scenes is None:
+            split, scene_ids = checkpoint_validation_scenes(src, ds, split)
+        else:
+            split, scene_ids = split or "train_pbr", list(parse_ids(scenes, "--scenes"))
+        check_scenes(ds, split, scene_ids, "--scenes")
+        models = ds.models()
+        est = Estimator.from_checkpoint(
+            src, device=device, models=models, options=EstimatorOptions(num_samples=samples)
+        )
+        est.check_models(models, ds.models_dir)
+        fits = {}
+        with progress_bar("calibrate", console, disable=not console.is_terminal) as progress:
+            for with_depth in (False, True) if depth else (False,):
+                task = progress.add_task("RGB-D" if with_depth else "RGB", total=None)
+                fits[with_depth] = score_temperatures(
+                    est,
+                    ds,
+                    split,
+                    scene_ids,
+                    grid,
+                    with_depth=with_depth,
+                    on_image=lambda k, n, task=task: progress.update(task, completed=k, total=n),
+                )
+        calibration = replace(est.calibration, temperature_rgb=fits[False].best.temperature)
+        if depth:
+            calibration = replace(calibration, temperature_rgbd=fits[True].best.temperature)
+        write_calibrated(src, out, calibration)
+    for fit in fits.values():
+        name = "RGB-D" if fit.with_depth else "RGB"
+        table = Table(title=f"{name}: temperature fit on scenes {list(scene_ids)} of {split!r}")
+        for col in ("T", "log-loss", "ECE", "mean confidence", "accuracy", "90% ellipsoid"):
+            table.add_column(col, justify="right")
+        for s in fit.scores:
+            best = " *" if s.temperature == fit.best.temperature else ""
+            table.add_row(
+                f"{s.temperature:g}",
+                f"{s.log_loss:.3f}{best}",
+                f"{s.ece:.3f}",
+                f"{s.mean_confidence:.3f}",
+                f"{s.accuracy:.3f}",
+                f"{s.ellipsoid_90:.3f}" + ("" if s.honest else " <"),
+            )
+        table.caption = (
+            "* the fit: least log-loss among temperatures whose 90% ellipsoid holds >= "
+            f"{ELLIPSOID_FLOOR:g} of the modes right by ADD(-S) < 0.1 d (< below it)"
+        )
+        console.print(table)
+    for fit in fits.values():
+        if fit.at_edge:
+            console.print(
+                f"{'RGB-D' if fit.with_depth else 'RGB'}: the best temperature is at the grid's end; widen "
+                "--temperatures",
+                style="yellow",
+                markup=False,
+                highlight=False,
+            )
+    console.print(
+        f"temperature RGB {calibration.temperature_rgb:g}, RGB-D {calibration.temperature_rgbd:g} "
+        f"({fits[False].scores[0].n} detections) -> {out}",
+        markup=False,
+        highlight=False,
+    )

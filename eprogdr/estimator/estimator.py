@@ -39,6 +39,7 @@ from eprogdr.devices import resolve_device
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.estimator.depth_refine import depth_refine_translation
+from eprogdr.estimator.temperature import Calibration, check_temperature
 from eprogdr.geometry import check_intrinsics
 from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.config import PnPConfig, solver_options
@@ -69,11 +70,13 @@ class EstimatorOptions:
     depth of the surface the mesh and the sensor disagree on).
     max_batch: RoIs per network forward. seed: AMIS generator seed (results are reproducible).
     temperature: the distribution is ∝ exp(−cost / temperature) (temperature scaling, Guo et al., ICML
-    2017): 1 is the distribution EPro-PnP's KL loss trained; below 1 sharpens it, above 1 broadens it.
-    Without depth the mode is unchanged and the Laplace covariance scales by it (up to the solver's
-    damping εI, negligible against a trained network's weights); with depth the image
-    term is weighed against the depth term by it. ``bench/estimator.py --temperature`` measures what it
-    does to the mode's confidence (ECE) and to the ellipsoids (``docs/model_card_estimator.md``).
+    2017); None (the default) takes the checkpoint's, fitted on validation scenes for RGB-only and for
+    RGB-D inference (``eprogdr calibrate``; ``eprogdr.estimator.temperature``; 1 where it has none, the
+    distribution EPro-PnP's KL loss trained); a number overrides both. Below 1 sharpens it, above 1
+    broadens it. Without depth the mode is unchanged and the Laplace covariance scales by it (up to the
+    solver's damping εI, negligible against a trained network's weights); with depth the image term is
+    weighed against the depth term by it. ``bench/estimator.py --temperature`` measures what it does to
+    the mode's confidence (ECE) and to the ellipsoids (``docs/model_card_estimator.md``).
     on_invalid: a detection whose correspondences give no valid pose (e.g. every point behind the camera)
     gets ``None`` in its place (``"none"``) or raises an ``InputError`` naming it (``"raise"``).
     """
@@ -86,7 +89,7 @@ class EstimatorOptions:
     depth_sigma_min: float = 0.005
     max_batch: int = 64
     seed: int = 0
-    temperature: float = 1.0
+    temperature: float | None = None
     on_invalid: Literal["none", "raise"] = "none"
 
     def __post_init__(self) -> None:
@@ -102,12 +105,8 @@ class EstimatorOptions:
             )
         if not self.depth_sigma_min > 0:
             raise InputError(f"expected a number > 0, got {self.depth_sigma_min!r}", field="depth_sigma_min")
-        if isinstance(self.temperature, bool) or not (
-            isinstance(self.temperature, int | float) and 1e-3 <= self.temperature <= 1e3
-        ):
-            raise InputError(
-                f"expected a number in [0.001, 1000], got {self.temperature!r}", field="temperature"
-            )
+        if self.temperature is not None:
+            check_temperature(self.temperature, "temperature")
         if self.on_invalid not in ("none", "raise"):
             raise InputError(f"expected 'none' or 'raise', got {self.on_invalid!r}", field="on_invalid")
 
@@ -137,8 +136,10 @@ class Estimator:
         device: torch.device,
         models: Mapping[int, ObjectModel] | None = None,
         pnp: PnPConfig = PnPConfig(),
+        calibration: Calibration = Calibration(),
     ):
-        """pnp: the EPro-PnP cost the network was trained under (the checkpoint's; ``PnPConfig``)."""
+        """pnp: the EPro-PnP cost the network was trained under (the checkpoint's; ``PnPConfig``).
+        calibration: the checkpoint's temperatures (``options.temperature`` None takes them)."""
         device = resolve_device(device)
         self.model = model.eval().to(device)
         self.obj_ids = tuple(int(o) for o in obj_ids)
@@ -150,6 +151,7 @@ class Estimator:
         self.models = dict(models) if models is not None else None
         self.pnp = pnp
         self.solver = solver_options(pnp)
+        self.calibration = calibration
 
     @classmethod
     def from_checkpoint(
@@ -188,6 +190,7 @@ class Estimator:
             device,
             models,
             ck.pnp,
+            ck.calibration,
         )
 
     # ------------------------------------------------------------------------------------------ checks
@@ -292,10 +295,20 @@ class Estimator:
 
     # --------------------------------------------------------------------------------------- inference
 
+    def temperature(self, with_depth: bool) -> float:
+        """The temperature of RGB-only (or, ``with_depth``, RGB-D) inference: ``options.temperature``,
+        else the checkpoint's (``calibration``)."""
+        if self.options.temperature is not None:
+            return float(self.options.temperature)
+        return self.calibration.temperature(with_depth)
+
     @torch.no_grad()
-    def forward(self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection]):
+    def forward(
+        self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection], *, with_depth: bool = False
+    ):
         """Network outputs and crops for the detections of one image (validated); ``w2d`` carries the
-        temperature (``EstimatorOptions.temperature``), so every density computed from it agrees."""
+        temperature of RGB-only inference (``with_depth``: of RGB-D; :meth:`temperature`), so every
+        density computed from it agrees."""
         H, W = image.shape[:2]
         self.check_detections(detections, (W, H))
         crops, items = [], []
@@ -312,10 +325,11 @@ class Estimator:
         )
         keys = ("roi_img", "class_index", "coord2d", "x2d", "center", "box_wh", "zoom", "scale", "K")
         out = self.model(**{k: batch[k] for k in keys})
-        if self.options.temperature != 1.0:
+        temperature = self.temperature(with_depth)
+        if temperature != 1.0:
             # The cost is quadratic in w2d and EPro-PnP's Huber threshold is proportional to it, so
             # w2d / √T divides the whole cost by T: exactly exp(−cost / T), the mode unchanged.
-            out = replace(out, w2d=out.w2d / math.sqrt(self.options.temperature))
+            out = replace(out, w2d=out.w2d / math.sqrt(temperature))
         return out, batch, crops
 
     def predict(
@@ -360,7 +374,7 @@ class Estimator:
 
     def _predict_chunk(self, image, K, detections, depth, offset: int) -> list[PoseDistribution | None]:
         o = self.options
-        out, batch, crops = self.forward(image, K, detections)
+        out, batch, crops = self.forward(image, K, detections, with_depth=depth is not None)
         mask = mask_probability(out.head.mask_visib).flatten(1)  # (B, N)
         w_init = out.w2d * (mask >= o.mask_threshold)[..., None]
         b = len(detections)

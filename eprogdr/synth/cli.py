@@ -8,21 +8,10 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from eprogdr.cli_support import parse_ids
 from eprogdr.errors import InputError
 from eprogdr.synth.config import SynthConfig, load_config
 from eprogdr.synth.generator import generate_dataset_stats
-
-
-def _parse_ids(text: str) -> tuple[int, ...]:
-    try:
-        ids = tuple(int(p) for p in text.replace(" ", "").split(",") if p)
-    except ValueError:
-        raise InputError(
-            f"expected comma-separated integer ids like '1,3,6', got {text!r}", field="--objects"
-        ) from None
-    if not ids:
-        raise InputError(f"expected at least one id, got {text!r}", field="--objects")
-    return ids
 
 
 def build_config(
@@ -55,7 +44,7 @@ def build_config(
         if value is not None:
             changes[name] = value
     if objects is not None:
-        changes["object_ids"] = _parse_ids(objects)
+        changes["object_ids"] = parse_ids(objects, "--objects")
         changes["models_path"] = None
     if models is not None:
         changes["models_path"] = models

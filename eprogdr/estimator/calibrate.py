@@ -1,0 +1,237 @@
+"""Fit an estimator checkpoint's temperatures on validation scenes and write them into a copy of it.
+
+For each temperature of a grid the estimator predicts every ground-truth box of the validation images
+(RGB only, and again with the depth images), and each distribution's probability that its mode is right
+is scored against whether it is (``eprogdr.metrics.calibration``). The temperature of least log-loss —
+a proper scoring rule, so the fit rewards confidences that equal the frequencies, not merely sharp or
+broad ones — is the checkpoint's for that input (``eprogdr.estimator.temperature.Calibration``), among
+the temperatures whose Laplace covariance stays an honest error model: at least ``ELLIPSOID_FLOOR`` of
+the ground truths of the modes right by ADD(-S) < 0.1 d inside the 90 % ellipsoid. The floor is there
+for the multi-view layer, whose per-view agreement test measures each view against its own covariance
+at χ²₆ (``sceneopt.frontend.agreement``): a temperature that sharpens the confidence past it makes right
+views disagree and drops them from the fusion (``docs/model_card_estimator.md``). Where no temperature
+of the grid reaches the floor, the one whose ellipsoid holds the most is taken. The expected calibration
+error is printed beside them; a best value at one of the grid's ends is reported, since the optimum may
+lie beyond it.
+
+The grid is scored by running the estimator, not by reweighting one set of samples: AMIS draws its
+proposal from the tempered distribution, so samples drawn at one temperature say little about the
+weight another one puts near the mode. Validation scenes must be scenes that training did not use
+(the recipe holds out the last ``val_scenes`` of its split); the held-out test scenes stay for scoring.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
+from eprogdr.checkpoints import ESTIMATOR
+from eprogdr.checkpoints.io import checkpoint_kind, load_checkpoint, save_checkpoint
+from eprogdr.errors import InputError
+from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_detections
+from eprogdr.estimator.temperature import Calibration, check_temperature
+from eprogdr.metrics.calibration import (
+    add_s_right,
+    confidence_sets,
+    ellipsoid_distance2,
+    expected_calibration_error,
+    inside_ellipsoid,
+    log_loss,
+    mode_confidence,
+    mode_correct,
+)
+
+DEFAULT_TEMPERATURES = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.8, 1.0)
+ELLIPSOID_FLOOR = 0.75
+"""The least share of right modes whose ground truth lies inside the 90 % ellipsoid (the lower bound of the
+project's calibration target, 0.75-0.98)."""
+CALIBRATION_KEY = "calibration"
+"""The checkpoint's field that holds the temperatures (``eprogdr.checkpoints.contents``)."""
+
+
+@dataclass(frozen=True)
+class TemperatureScore:
+    """How the distributions at one temperature score on the validation detections."""
+
+    temperature: float
+    n: int
+    log_loss: float
+    ece: float
+    mean_confidence: float
+    accuracy: float
+    ellipsoid_90: float
+    """The share of modes right by ADD(-S) < 0.1 d whose ground truth is inside the 90 % ellipsoid (NaN:
+    no such mode)."""
+
+    @property
+    def honest(self) -> bool:
+        """The covariance holds at least ``ELLIPSOID_FLOOR`` of the right modes' truths (or none is right)."""
+        return not self.ellipsoid_90 < ELLIPSOID_FLOOR
+
+
+@dataclass(frozen=True)
+class TemperatureFit:
+    """The scores of a temperature grid for RGB-only (``with_depth`` False) or RGB-D inference."""
+
+    with_depth: bool
+    scores: tuple[TemperatureScore, ...]
+
+    @property
+    def best(self) -> TemperatureScore:
+        """The temperature of least log-loss among the honest ones (``TemperatureScore.honest``); none
+        honest: the one whose ellipsoid holds the most."""
+        honest = [s for s in self.scores if s.honest]
+        if not honest:
+            return max(self.scores, key=lambda s: s.ellipsoid_90)
+        return min(honest, key=lambda s: s.log_loss)
+
+    @property
+    def at_edge(self) -> bool:
+        """The best temperature is the grid's smallest or largest: the optimum may lie beyond it."""
+        ts = [s.temperature for s in self.scores]
+        return len(ts) > 1 and self.best.temperature in (min(ts), max(ts))
+
+
+def check_temperatures(temperatures: Sequence[float], field: str = "temperatures") -> tuple[float, ...]:
+    """A grid of distinct temperatures in [0.001, 1000], sorted; InputError naming ``field``."""
+    ts = tuple(sorted(check_temperature(t, field) for t in temperatures))
+    if not ts:
+        raise InputError("expected at least one temperature", field=field)
+    if len(set(ts)) != len(ts):
+        raise InputError(f"expected distinct temperatures, got {list(temperatures)}", field=field)
+    return ts
+
+
+def check_scenes(dataset: BopDataset, split: str, scene_ids: Sequence[int], field: str = "scenes") -> None:
+    """Refuse (InputError naming ``field``) no scenes, or scenes that ``split`` does not have."""
+    known = dataset.scene_ids(split)
+    if not scene_ids or any(s not in known for s in scene_ids):
+        raise InputError(f"expected scenes of split {split!r} ({known}), got {list(scene_ids)}", field=field)
+
+
+def checkpoint_validation_scenes(
+    path: str | Path, dataset: BopDataset, split: str | None = None
+) -> tuple[str, list[int]]:
+    """The split (its config's ``split`` unless ``split`` is given) and the scenes the checkpoint's training
+    validated on: the last ``val_scenes`` of that split in ``dataset``. InputError naming ``--scenes`` for a
+    checkpoint whose config does not say."""
+    from eprogdr.train.holdout import held_out_scenes
+
+    config = load_checkpoint(path).get("config")
+    config = config if isinstance(config, dict) else {}
+    split = config.get("split") if split is None else split
+    n = config.get("val_scenes")
+    if not isinstance(split, str) or isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InputError(
+            "the checkpoint's config names no validation scenes (split, val_scenes): give the scenes",
+            path=path,
+            field="--scenes",
+        )
+    return split, held_out_scenes(dataset, split, n)[1]
+
+
+def score_temperatures(
+    estimator,
+    dataset: BopDataset,
+    split: str,
+    scene_ids: Sequence[int],
+    temperatures: Sequence[float] = DEFAULT_TEMPERATURES,
+    *,
+    with_depth: bool = False,
+    on_image: Callable[[int, int], None] | None = None,
+) -> TemperatureFit:
+    """Score each temperature on the ground-truth boxes of the scenes ``scene_ids`` of ``split``.
+
+    estimator: an ``eprogdr.estimator.Estimator`` (not changed: each temperature runs on a copy whose
+    ``options.temperature`` is set). with_depth: predict with each image's depth (every image must have
+    one). Detections whose correspondences give no valid pose have no mode and are left out.
+    on_image(done, total): progress after each image.
+    """
+    temperatures = check_temperatures(temperatures)
+    check_scenes(dataset, split, scene_ids)
+    geoms = confidence_sets(dataset.models(), dataset.eval_models())
+    ests = []
+    for t in temperatures:
+        est = copy.copy(estimator)
+        est.options = dataclasses.replace(estimator.options, temperature=t)
+        ests.append(est)
+    records = [r for s in scene_ids for r in dataset.scene(split, s).images.values()]
+    confidence: list[list[float]] = [[] for _ in temperatures]
+    correct: list[list[bool]] = [[] for _ in temperatures]
+    distance2: list[list[float]] = [[] for _ in temperatures]
+    add_right: list[list[bool]] = [[] for _ in temperatures]
+    for k, rec in enumerate(records):
+        dets = ground_truth_detections(rec, estimator.obj_ids)
+        # the instances ground_truth_detections made the boxes of, in the same order
+        gts = [
+            g for g in rec.gt if g.info.visib_fract >= GT_MIN_VISIB_FRACT and g.obj_id in estimator.obj_ids
+        ]
+        if dets:
+            image = load_rgb(rec)
+            depth = None
+            if with_depth:
+                if rec.depth_path is None:
+                    raise InputError(
+                        f"scene {rec.scene_id} im_id {rec.im_id} has no depth image: RGB-D calibration needs "
+                        "one for every validation image",
+                        path=dataset.scene_dir(split, rec.scene_id),
+                        field="depth",
+                    )
+                depth = load_depth(rec)
+            for i, est in enumerate(ests):
+                dists = est.predict(image, rec.camera.K, dets, depth, image_path=rec.rgb_path)
+                for dist, g in zip(dists, gts, strict=True):
+                    if dist is None:
+                        continue
+                    geom = geoms[g.obj_id]
+                    confidence[i].append(mode_confidence(dist.samples, dist.log_weights, dist.mode, geom))
+                    correct[i].append(mode_correct(dist.mode, g.T_cam_obj, geom))
+                    distance2[i].append(ellipsoid_distance2(dist.mode, dist.covariance, g.T_cam_obj, geom))
+                    add_right[i].append(add_s_right(dist.mode, g.T_cam_obj, geom))
+        if on_image is not None:
+            on_image(k + 1, len(records))
+    scores = []
+    for t, conf, right, d2, near in zip(temperatures, confidence, correct, distance2, add_right, strict=True):
+        c, y, d2, near = (
+            np.asarray(conf),
+            np.asarray(right, dtype=bool),
+            np.asarray(d2),
+            np.asarray(near, dtype=bool),
+        )
+        if not len(c):
+            raise InputError(
+                f"the scenes {list(scene_ids)} of split {split!r} gave no detection to calibrate on "
+                f"(no ground truth with visib_fract >= {GT_MIN_VISIB_FRACT} of the checkpoint's objects)",
+                path=dataset.split_dir(split),
+            )
+        inside = float(np.mean(inside_ellipsoid(d2[near]))) if near.any() else float("nan")
+        scores.append(
+            TemperatureScore(
+                t,
+                len(c),
+                log_loss(c, y),
+                expected_calibration_error(c, y),
+                float(c.mean()),
+                float(y.mean()),
+                inside,
+            )
+        )
+    return TemperatureFit(with_depth, tuple(scores))
+
+
+def write_calibrated(src: str | Path, dst: str | Path, calibration: Calibration) -> None:
+    """A copy of the estimator checkpoint ``src`` (training or exported) at ``dst``, every field kept and
+    ``calibration`` set (atomic, checksummed); InputError for a detector checkpoint."""
+    ckpt = load_checkpoint(src)
+    kind = checkpoint_kind(ckpt, src)
+    if kind != ESTIMATOR:
+        raise InputError(
+            f"is a {kind} checkpoint: only an estimator's distributions are calibrated", path=src
+        )
+    save_checkpoint(dst, {**ckpt, CALIBRATION_KEY: dataclasses.asdict(calibration)})

@@ -1,0 +1,176 @@
+"""``eprogdr calibrate``: the temperature grid is scored by running the estimator, the least log-loss
+wins, and the copy it writes carries the temperatures (the source checkpoint untouched)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from eprogdr.bop.dataset import BopDataset
+from eprogdr.checkpoints import DEMO, DETECTOR, shipped_path
+from eprogdr.checkpoints.contents import read_estimator_checkpoint
+from eprogdr.checkpoints.io import load_checkpoint, save_checkpoint
+from eprogdr.cli import app
+from eprogdr.errors import InputError
+from eprogdr.estimator import Estimator, EstimatorOptions
+from eprogdr.estimator.calibrate import (
+    ELLIPSOID_FLOOR,
+    TemperatureFit,
+    TemperatureScore,
+    check_temperatures,
+    checkpoint_validation_scenes,
+    score_temperatures,
+    write_calibrated,
+)
+from eprogdr.estimator.temperature import Calibration
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def dataset(tiny_multiview_dataset):
+    return BopDataset(tiny_multiview_dataset)
+
+
+def test_sharper_distributions_put_more_weight_on_their_mode(dataset):
+    # the demo network on the tiny scenes: at T = 0.2 the samples crowd the mode, at T = 3 they leave it;
+    # which detections are right does not depend on the temperature without depth
+    est = Estimator.from_checkpoint(DEMO, device="cpu", options=EstimatorOptions(num_samples=64))
+    fit = score_temperatures(est, dataset, "test", [0], (3.0, 0.2, 1.0))
+    assert [s.temperature for s in fit.scores] == [0.2, 1.0, 3.0]
+    conf = [s.mean_confidence for s in fit.scores]
+    assert conf[0] > conf[1] > conf[2]
+    assert len({s.accuracy for s in fit.scores}) == 1 and len({s.n for s in fit.scores}) == 1
+    assert fit.scores[0].n >= 4
+    assert est.options.temperature is None  # the estimator given is not changed
+    # the error model broadens with the temperature
+    inside = [s.ellipsoid_90 for s in fit.scores]
+    assert inside[0] <= inside[1] <= inside[2]
+    assert fit.best.honest and fit.best == min((s for s in fit.scores if s.honest), key=lambda s: s.log_loss)
+
+
+def _fit(losses, inside=(0.8, 0.85, 0.9)):
+    temperatures = (0.2, 0.5, 1.0)
+    scores = zip(temperatures, losses, inside, strict=True)
+    return TemperatureFit(False, tuple(TemperatureScore(t, 10, v, 0.1, 0.5, 0.5, e) for t, v, e in scores))
+
+
+def test_the_best_temperature_is_the_least_log_loss_and_an_end_is_flagged():
+    assert _fit((0.9, 0.4, 0.6)).best.temperature == 0.5 and not _fit((0.9, 0.4, 0.6)).at_edge
+    assert _fit((0.3, 0.4, 0.6)).best.temperature == 0.2 and _fit((0.3, 0.4, 0.6)).at_edge
+
+
+def test_the_fit_keeps_the_covariance_an_honest_error_model():
+    # the sharpest temperature scores the least log-loss but its 90 % ellipsoid holds 0.6 of the right
+    # modes' truths: below ELLIPSOID_FLOOR, it is passed over
+    assert ELLIPSOID_FLOOR == 0.75
+    assert _fit((0.3, 0.4, 0.6), inside=(0.6, 0.8, 0.9)).best.temperature == 0.5
+    # none honest: the broadest error model
+    assert _fit((0.3, 0.4, 0.6), inside=(0.4, 0.5, 0.7)).best.temperature == 1.0
+    # no right mode at all (NaN): nothing to hold, the log-loss decides
+    nan = float("nan")
+    assert _fit((0.3, 0.4, 0.6), inside=(nan, nan, nan)).best.temperature == 0.2
+
+
+def test_a_bad_grid_or_scene_names_its_argument(dataset):
+    assert check_temperatures([1.0, 0.3]) == (0.3, 1.0)
+    for bad, match in (([], "at least one"), ([0.5, 0.5], "distinct"), ([0.0], "temperatures")):
+        with pytest.raises(InputError, match=match):
+            check_temperatures(bad)
+    est = Estimator.from_checkpoint(DEMO, device="cpu")
+    with pytest.raises(InputError, match=r"expected scenes of split 'test' \(\[0, 1\]\), got \[7\]"):
+        score_temperatures(est, dataset, "test", [7])
+
+
+def test_the_copy_carries_the_calibration_and_the_source_is_kept(tmp_path):
+    src = shipped_path("estimator", DEMO)
+    before = src.read_bytes()
+    out = tmp_path / "calibrated.pt"
+    write_calibrated(src, out, Calibration(0.35, 0.2))
+    assert src.read_bytes() == before
+    assert read_estimator_checkpoint(out).calibration == Calibration(0.35, 0.2)
+    a, b = load_checkpoint(src), load_checkpoint(out)
+    assert set(b) - set(a) <= {"calibration"}
+    assert all(np.array_equal(a["model"][k].numpy(), b["model"][k].numpy()) for k in a["model"])
+    with pytest.raises(InputError, match="is a detector checkpoint"):
+        write_calibrated(shipped_path(DETECTOR, DEMO), tmp_path / "x.pt", Calibration())
+
+
+def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset, tiny_checkpoints, tmp_path):
+    out = tmp_path / "calibrated.pt"
+    args = [
+        "calibrate",
+        "--estimator",
+        str(tiny_checkpoints["phase2"]),
+        "--dataset",
+        str(tiny_multiview_dataset),
+    ]
+    args += [
+        "--split",
+        "test",
+        "--scenes",
+        "0",
+        "--temperatures",
+        "0.5,2",
+        "--samples",
+        "16",
+        "--out",
+        str(out),
+    ]
+    r = runner.invoke(app, args, terminal_width=200)
+    assert r.exit_code == 0, r.output
+    assert "RGB: temperature fit on scenes [0]" in r.output and "RGB-D: temperature fit" in r.output
+    cal = read_estimator_checkpoint(out).calibration
+    assert cal.temperature_rgb in (0.5, 2.0) and cal.temperature_rgbd in (0.5, 2.0)
+    assert f"temperature RGB {cal.temperature_rgb:g}, RGB-D {cal.temperature_rgbd:g}" in r.output
+    # a two-value grid's best is always one of its ends
+    assert "the best temperature is at the grid's end" in r.output
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2 and "--overwrite" in r.output
+    # RGB only: the RGB-D temperature stays the checkpoint's
+    out2 = tmp_path / "rgb.pt"
+    r = runner.invoke(app, [*args[:-1], str(out2), "--no-depth"])
+    assert r.exit_code == 0, r.output
+    assert "RGB-D: temperature fit" not in r.output
+    assert read_estimator_checkpoint(out2).calibration.temperature_rgbd == 1.0
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        (("--scenes", "0,x"), "--scenes"),
+        (("--scenes", "9"), "--scenes"),
+        (("--temperatures", "0.5,hot"), "--temperatures"),
+        (("--temperatures", "0.5,0"), "--temperatures"),
+    ],
+)
+def test_bad_arguments_are_one_line_naming_them(change, field, tiny_multiview_dataset, tmp_path):
+    opts = {
+        "--estimator": "demo",
+        "--dataset": str(tiny_multiview_dataset),
+        "--split": "test",
+        "--scenes": "0",
+    }
+    opts.update({"--temperatures": "0.5,1", "--out": str(tmp_path / "c.pt")})
+    opts[change[0]] = change[1]
+    r = runner.invoke(app, ["calibrate", *[x for kv in opts.items() for x in kv]])
+    assert r.exit_code == 2
+    assert f"{field}" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "c.pt").exists()
+
+
+def test_by_default_the_scenes_are_those_its_training_validated_on(
+    tiny_train_dataset, tiny_checkpoints, tmp_path
+):
+    ds = BopDataset(tiny_train_dataset)
+    ck = load_checkpoint(tiny_checkpoints["phase2"])
+    n = ck["config"]["val_scenes"]
+    split, scenes = checkpoint_validation_scenes(tiny_checkpoints["phase2"], ds)
+    assert (split, scenes) == (ck["config"]["split"], ds.scene_ids(split)[-n:])
+    del ck["config"]["val_scenes"]
+    crafted = tmp_path / "no_val.pt"
+    save_checkpoint(crafted, ck)
+    with pytest.raises(InputError, match="names no validation scenes") as err:
+        checkpoint_validation_scenes(crafted, ds)
+    assert err.value.field == "--scenes" and str(crafted) in str(err.value)
