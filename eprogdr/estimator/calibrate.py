@@ -206,8 +206,9 @@ def score_temperatures(
         )
         if not len(c):
             raise InputError(
-                f"the scenes {list(scene_ids)} of split {split!r} gave no detection to calibrate on "
-                f"(no ground truth with visib_fract >= {GT_MIN_VISIB_FRACT} of the checkpoint's objects)",
+                f"the scenes {list(scene_ids)} of split {split!r} gave no detection to calibrate on (a "
+                f"ground truth of the checkpoint's objects with visib_fract >= {GT_MIN_VISIB_FRACT} whose "
+                "correspondences give a valid pose)",
                 path=dataset.split_dir(split),
             )
         inside = float(np.mean(inside_ellipsoid(d2[near]))) if near.any() else float("nan")

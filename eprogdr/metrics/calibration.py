@@ -60,7 +60,7 @@ def confidence_sets(
     models: Mapping[int, ObjectModel], eval_models: Mapping[int, ObjectModel] | None = None
 ) -> dict[int, ConfidenceSet]:
     """Per object: ~300 points of its evaluation model (``eval_models``, default ``models``), its
-    symmetries with 36 steps per continuous one, and its diameter."""
+    symmetries with 36 steps per continuous one (and the full set), and its diameter."""
     eval_models = models if eval_models is None else eval_models
     out = {}
     for o, m in models.items():
