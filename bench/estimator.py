@@ -47,7 +47,7 @@ from eprogdr.bop.results import PoseEstimate
 from eprogdr.bop.symmetry import symmetry_transforms
 from eprogdr.checkpoints.io import load_checkpoint
 from eprogdr.estimator import Estimator, EstimatorOptions, resolve_checkpoint
-from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_detections
+from eprogdr.estimator.dataset_predict import ground_truth_detections, ground_truth_instances
 from eprogdr.metrics.calibration import (
     ConfidenceSet,
     closest_symmetric,
@@ -146,7 +146,7 @@ def run(args) -> dict:
             continue
         img = load_rgb(rec)
         # the instances ground_truth_detections made the boxes of, in the same order
-        gts = [g for g in rec.gt if g.info.visib_fract >= GT_MIN_VISIB_FRACT and g.obj_id in est2.obj_ids]
+        gts = ground_truth_instances(rec, est2.obj_ids)
         out1, _, _ = est1.forward(img, rec.camera.K, dets)
         for d, R, t in zip(dets, out1.R.double().numpy(), out1.t.double().numpy(), strict=True):
             T = np.eye(4)

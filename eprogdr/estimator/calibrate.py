@@ -34,7 +34,11 @@ from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.checkpoints import ESTIMATOR
 from eprogdr.checkpoints.io import checkpoint_kind, load_checkpoint, save_checkpoint
 from eprogdr.errors import InputError
-from eprogdr.estimator.dataset_predict import GT_MIN_VISIB_FRACT, ground_truth_detections
+from eprogdr.estimator.dataset_predict import (
+    GT_MIN_VISIB_FRACT,
+    ground_truth_detections,
+    ground_truth_instances,
+)
 from eprogdr.estimator.temperature import Calibration, check_temperature
 from eprogdr.metrics.calibration import (
     add_s_right,
@@ -168,10 +172,7 @@ def score_temperatures(
     add_right: list[list[bool]] = [[] for _ in temperatures]
     for k, rec in enumerate(records):
         dets = ground_truth_detections(rec, estimator.obj_ids)
-        # the instances ground_truth_detections made the boxes of, in the same order
-        gts = [
-            g for g in rec.gt if g.info.visib_fract >= GT_MIN_VISIB_FRACT and g.obj_id in estimator.obj_ids
-        ]
+        gts = ground_truth_instances(rec, estimator.obj_ids)  # the instances of the boxes, in order
         if dets:
             image = load_rgb(rec)
             depth = None

@@ -12,7 +12,7 @@ import numpy as np
 
 from eprogdr.bop.dataset import BopDataset, load_depth, load_image_size, load_rgb
 from eprogdr.bop.detections import Detection
-from eprogdr.bop.records import ImageRecord
+from eprogdr.bop.records import GTInstance, ImageRecord
 from eprogdr.bop.results import PoseEstimate
 from eprogdr.data.roi_dataset import clip_box
 from eprogdr.distribution import DetectionDistribution, mode_estimates
@@ -24,9 +24,9 @@ GT_MIN_VISIB_FRACT = 0.1
 """Ground-truth boxes are made for instances at least this visible (BOP19's target definition)."""
 
 
-def ground_truth_detections(record: ImageRecord, obj_ids: Sequence[int] | None = None) -> list[Detection]:
-    """One detection per sufficiently visible GT instance: its amodal box clipped to the image, score 1."""
-    W, H = load_image_size(record)
+def ground_truth_instances(record: ImageRecord, obj_ids: Sequence[int] | None = None) -> list[GTInstance]:
+    """The GT instances that get a box (visib_fract >= ``GT_MIN_VISIB_FRACT``, of ``obj_ids`` when given),
+    in the order of :func:`ground_truth_detections`; InputError without scene_gt_info.json."""
     out = []
     for g in record.gt:
         if g.info is None:
@@ -34,12 +34,19 @@ def ground_truth_detections(record: ImageRecord, obj_ids: Sequence[int] | None =
                 f"scene {record.scene_id} im_id {record.im_id}: ground-truth boxes need scene_gt_info.json",
                 field="detections",
             )
-        if g.info.visib_fract < GT_MIN_VISIB_FRACT or (obj_ids is not None and g.obj_id not in obj_ids):
-            continue
-        out.append(
-            Detection(record.scene_id, record.im_id, g.obj_id, tuple(clip_box(g.info.bbox_obj, W, H)), 1.0)
-        )
+        if g.info.visib_fract >= GT_MIN_VISIB_FRACT and (obj_ids is None or g.obj_id in obj_ids):
+            out.append(g)
     return out
+
+
+def ground_truth_detections(record: ImageRecord, obj_ids: Sequence[int] | None = None) -> list[Detection]:
+    """One detection per sufficiently visible GT instance (:func:`ground_truth_instances`): its amodal box
+    clipped to the image, score 1."""
+    W, H = load_image_size(record)
+    return [
+        Detection(record.scene_id, record.im_id, g.obj_id, tuple(clip_box(g.info.bbox_obj, W, H)), 1.0)
+        for g in ground_truth_instances(record, obj_ids)
+    ]
 
 
 @dataclass(frozen=True)
