@@ -3,7 +3,7 @@ the calibration of the phase-2 distributions, training and inference speed. One 
 
     .venv/bin/python bench/estimator.py --dataset HELDOUT --phase1 RUN1/best.pt --phase2 RUN2/best.pt|demo
                                         [--split test] [--num-samples 512] [--threads 2] [--json OUT]
-                                        [--temperature T]
+                                        [--temperature T] [--depth-sigma-scale S]
 
 - Boxes: ground truth (each instance with visib_fract >= 0.1, amodal box clipped to the image), so the
   scores measure the pose estimator alone. Scores: ``eprogdr.metrics.evaluate`` (BOP19 AR, AR_VSD/MSSD/
@@ -22,8 +22,8 @@ the calibration of the phase-2 distributions, training and inference speed. One 
 - Rotations (RGB only and RGB-D), medians over detections, up to symmetry: the mode's error against
   the median error its Laplace covariance predicts and the samples' weighted median angle from the
   mode, and the share of right modes inside the 90 % ellipsoid: whether the core or the samples are
-  off when the confidence is. Phase 2 runs at its checkpoint's temperatures (``eprogdr calibrate``);
-  ``--temperature`` overrides them (``EstimatorOptions.temperature``).
+  off when the confidence is. Phase 2 runs at its checkpoint's temperatures and depth σ scale (``eprogdr
+  calibrate``); ``--temperature`` and ``--depth-sigma-scale`` override them (``EstimatorOptions``).
 - Speed: training images/s per phase (recorded in each checkpoint); inference ms per RoI of
   ``Estimator.predict`` (crops, network, initial pose, LM, ``--num-samples`` AMIS samples), image loading
   excluded, at ``--threads`` torch threads.
@@ -133,7 +133,8 @@ def run(args) -> dict:
     p2d = []
     opts = EstimatorOptions(num_samples=args.num_samples)
     est1 = Estimator.from_checkpoint(args.phase1, device="cpu", options=opts, models=models)
-    opts2 = EstimatorOptions(num_samples=args.num_samples, temperature=args.temperature)
+    opts2 = EstimatorOptions(num_samples=args.num_samples, temperature=args.temperature,
+                             depth_sigma_scale=args.depth_sigma_scale)
     est2 = Estimator.from_checkpoint(args.phase2, device="cpu", options=opts2, models=models)
     for est in (est1, est2):
         est.check_models(models, ds.models_dir)
@@ -209,7 +210,8 @@ def run(args) -> dict:
     }
     return {"phase1": s1, "phase2": s2, "phase2_rgbd": s2d, "calibration": calib, "speed": speed,
             "depth": {k: _summary(v) for k, v in depth_rows.items()},
-            "temperature": {"rgb": est2.temperature(False), "rgbd": est2.temperature(True)}}
+            "temperature": {"rgb": est2.temperature(False), "rgbd": est2.temperature(True),
+                            "depth_sigma_scale": est2.depth_sigma_scale()}}
 
 
 def _row(r) -> dict:
@@ -255,7 +257,8 @@ def report(res: dict, console: Console) -> dict:
                        f"{d['heavy_dist_median']:.3f}", f"{d['median_agrees']:.3f}")
     console.print(t4)
     t5 = Table(title="phase-2 rotations: the Laplace core against the samples "
-               f"(temperature RGB {res['temperature']['rgb']:g}, RGB-D {res['temperature']['rgbd']:g})")
+               f"(temperature RGB {res['temperature']['rgb']:g}, RGB-D {res['temperature']['rgbd']:g}, "
+               f"depth sigma x {res['temperature']['depth_sigma_scale']:g})")
     t5.caption = ("medians over detections, degrees, up to symmetry: the mode's error; the median error the "
                   "Laplace covariance predicts (1.538 σ per axis); the samples' weighted median angle from "
                   "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d) inside it")
@@ -309,6 +312,9 @@ def main() -> None:
     p.add_argument("--temperature", type=float, default=None,
                    help="phase 2's EstimatorOptions.temperature (default: the checkpoint's, from "
                         "`eprogdr calibrate`; 1: the distribution the KL loss trained)")
+    p.add_argument("--depth-sigma-scale", type=float, default=None,
+                   help="phase 2's EstimatorOptions.depth_sigma_scale, the factor on the depth measurement's "
+                        "sigma (default: the checkpoint's)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = p.parse_args()
     console = Console()

@@ -1,5 +1,6 @@
-"""``eprogdr calibrate``: the temperature grid is scored by running the estimator, the least log-loss
-wins, and the copy it writes carries the temperatures (the source checkpoint untouched)."""
+"""``eprogdr calibrate``: the temperature grid (RGB-D: temperatures × depth σ scales) is scored by running
+the estimator, the least log-loss wins, and the copy it writes carries the calibration (the source
+checkpoint untouched)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from eprogdr.estimator.calibrate import (
     ELLIPSOID_FLOOR,
     TemperatureFit,
     TemperatureScore,
+    check_depth_sigma_scales,
     check_temperatures,
     checkpoint_validation_scenes,
     score_temperatures,
@@ -48,17 +50,42 @@ def test_sharper_distributions_put_more_weight_on_their_mode(dataset):
     inside = [s.ellipsoid_90 for s in fit.scores]
     assert inside[0] <= inside[1] <= inside[2]
     assert fit.best.honest and fit.best == min((s for s in fit.scores if s.honest), key=lambda s: s.log_loss)
+    assert {s.depth_sigma_scale for s in fit.scores} == {1.0}  # RGB only: no depth term to scale
 
 
-def _fit(losses, inside=(0.8, 0.85, 0.9)):
+def test_with_depth_every_temperature_meets_every_depth_sigma_scale(dataset):
+    # a narrower depth measurement puts more of the samples' weight near the mode at each temperature
+    est = Estimator.from_checkpoint(
+        DEMO, device="cpu", models=dataset.models(), options=EstimatorOptions(num_samples=64)
+    )
+    fit = score_temperatures(
+        est, dataset, "test", [0], (0.5, 1.0), with_depth=True, depth_sigma_scales=(1.0, 0.3)
+    )
+    assert [(s.temperature, s.depth_sigma_scale) for s in fit.scores] == [
+        (0.5, 0.3),
+        (0.5, 1.0),
+        (1.0, 0.3),
+        (1.0, 1.0),
+    ]
+    conf = {(s.temperature, s.depth_sigma_scale): s.mean_confidence for s in fit.scores}
+    assert conf[0.5, 0.3] > conf[0.5, 1.0] and conf[1.0, 0.3] > conf[1.0, 1.0]
+    assert est.options.depth_sigma_scale is None
+
+
+def _fit(losses, inside=(0.8, 0.85, 0.9), scales=(1.0, 1.0, 1.0)):
     temperatures = (0.2, 0.5, 1.0)
-    scores = zip(temperatures, losses, inside, strict=True)
-    return TemperatureFit(False, tuple(TemperatureScore(t, 10, v, 0.1, 0.5, 0.5, e) for t, v, e in scores))
+    scores = zip(temperatures, losses, inside, scales, strict=True)
+    return TemperatureFit(
+        False, tuple(TemperatureScore(t, 10, v, 0.1, 0.5, 0.5, e, s) for t, v, e, s in scores)
+    )
 
 
 def test_the_best_temperature_is_the_least_log_loss_and_an_end_is_flagged():
     assert _fit((0.9, 0.4, 0.6)).best.temperature == 0.5 and not _fit((0.9, 0.4, 0.6)).at_edge
     assert _fit((0.3, 0.4, 0.6)).best.temperature == 0.2 and _fit((0.3, 0.4, 0.6)).at_edge
+    # a depth sigma scale at its grid's end is flagged too, an inner one is not
+    assert _fit((0.9, 0.4, 0.6), scales=(0.5, 0.3, 1.0)).at_edge
+    assert not _fit((0.9, 0.4, 0.6), scales=(0.3, 0.5, 1.0)).at_edge
 
 
 def test_the_fit_keeps_the_covariance_an_honest_error_model():
@@ -78,6 +105,10 @@ def test_a_bad_grid_or_scene_names_its_argument(dataset):
     for bad, match in (([], "at least one"), ([0.5, 0.5], "distinct"), ([0.0], "temperatures")):
         with pytest.raises(InputError, match=match):
             check_temperatures(bad)
+    assert check_depth_sigma_scales([1.0, 0.5]) == (0.5, 1.0)
+    for bad, match in (([], "at least one"), ([0.5, 0.5], "distinct"), ([200.0], "depth_sigma_scales")):
+        with pytest.raises(InputError, match=match):
+            check_depth_sigma_scales(bad)
     est = Estimator.from_checkpoint(DEMO, device="cpu")
     with pytest.raises(InputError, match=r"expected scenes of split 'test' \(\[0, 1\]\), got \[7\]"):
         score_temperatures(est, dataset, "test", [7])
@@ -87,9 +118,9 @@ def test_the_copy_carries_the_calibration_and_the_source_is_kept(tmp_path):
     src = shipped_path("estimator", DEMO)
     before = src.read_bytes()
     out = tmp_path / "calibrated.pt"
-    write_calibrated(src, out, Calibration(0.35, 0.2))
+    write_calibrated(src, out, Calibration(0.35, 0.2, 0.5))
     assert src.read_bytes() == before
-    assert read_estimator_checkpoint(out).calibration == Calibration(0.35, 0.2)
+    assert read_estimator_checkpoint(out).calibration == Calibration(0.35, 0.2, 0.5)
     a, b = load_checkpoint(src), load_checkpoint(out)
     assert set(b) - set(a) <= {"calibration"}
     assert all(np.array_equal(a["model"][k].numpy(), b["model"][k].numpy()) for k in a["model"])
@@ -113,6 +144,8 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
         "0",
         "--temperatures",
         "0.5,2",
+        "--depth-sigma-scales",
+        "0.5,1",
         "--samples",
         "16",
         "--out",
@@ -123,9 +156,11 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
     assert "RGB: temperature fit on scenes [0]" in r.output and "RGB-D: temperature fit" in r.output
     cal = read_estimator_checkpoint(out).calibration
     assert cal.temperature_rgb in (0.5, 2.0) and cal.temperature_rgbd in (0.5, 2.0)
-    assert f"temperature RGB {cal.temperature_rgb:g}, RGB-D {cal.temperature_rgbd:g}" in r.output
+    assert cal.depth_sigma_scale in (0.5, 1.0)
+    line = f"temperature RGB {cal.temperature_rgb:g}, RGB-D {cal.temperature_rgbd:g}, depth sigma x "
+    assert f"{line}{cal.depth_sigma_scale:g}" in r.output
     # a two-value grid's best is always one of its ends
-    assert "the best temperature is at the grid's end" in r.output
+    assert "the best temperature or depth sigma scale is at the grid's end" in r.output
     r = runner.invoke(app, args)
     assert r.exit_code == 2 and "--overwrite" in r.output
     # RGB only: the RGB-D temperature stays the checkpoint's
@@ -134,6 +169,7 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
     assert r.exit_code == 0, r.output
     assert "RGB-D: temperature fit" not in r.output
     assert read_estimator_checkpoint(out2).calibration.temperature_rgbd == 1.0
+    assert read_estimator_checkpoint(out2).calibration.depth_sigma_scale == 1.0
 
 
 @pytest.mark.parametrize(
@@ -143,6 +179,8 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
         (("--scenes", "9"), "--scenes"),
         (("--temperatures", "0.5,hot"), "--temperatures"),
         (("--temperatures", "0.5,0"), "--temperatures"),
+        (("--depth-sigma-scales", "0.5,x"), "--depth-sigma-scales"),
+        (("--depth-sigma-scales", "0"), "--depth-sigma-scales"),
     ],
 )
 def test_bad_arguments_are_one_line_naming_them(change, field, tiny_multiview_dataset, tmp_path):

@@ -1,12 +1,12 @@
-"""The temperatures a checkpoint carries: checked once, read by the estimator for RGB-only and for RGB-D
-inference, overridden by ``EstimatorOptions.temperature``, kept by an export."""
+"""The temperatures and the depth σ scale a checkpoint carries: checked once, read by the estimator for
+RGB-only and for RGB-D inference, overridden by ``EstimatorOptions``, kept by an export."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from eprogdr.bop.dataset import BopDataset, load_rgb
+from eprogdr.bop.dataset import BopDataset, load_depth, load_rgb
 from eprogdr.checkpoints.contents import read_estimator_checkpoint
 from eprogdr.checkpoints.io import export_checkpoint, load_checkpoint, save_checkpoint
 from eprogdr.errors import InputError
@@ -18,28 +18,32 @@ from eprogdr.estimator.temperature import Calibration
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
     ck = load_checkpoint(resolve_checkpoint(DEMO))
-    ck["calibration"] = {"temperature_rgb": 0.5, "temperature_rgbd": 2.0}
+    ck["calibration"] = {"temperature_rgb": 0.5, "temperature_rgbd": 2.0, "depth_sigma_scale": 0.5}
     path = tmp_path_factory.mktemp("calibrated") / "demo_calibrated.pt"
     save_checkpoint(path, ck)
     return path
 
 
-def test_a_calibration_is_two_checked_temperatures():
-    c = Calibration(0.4, 0.3)
-    assert (c.temperature(False), c.temperature(True)) == (0.4, 0.3)
-    assert Calibration() == Calibration(1.0, 1.0)
-    for field in ("temperature_rgb", "temperature_rgbd"):
+def test_a_calibration_is_two_checked_temperatures_and_a_depth_sigma_scale():
+    c = Calibration(0.4, 0.3, 0.5)
+    assert (c.temperature(False), c.temperature(True), c.depth_sigma_scale) == (0.4, 0.3, 0.5)
+    assert Calibration() == Calibration(1.0, 1.0, 1.0)
+    for field in ("temperature_rgb", "temperature_rgbd", "depth_sigma_scale"):
         for bad in (0.0, -1.0, float("nan"), float("inf"), True, "0.5", 1e4):
             with pytest.raises(InputError, match=field):
                 Calibration(**{field: bad})
+    for bad in (0.0, 1e-3, 1e3):
+        with pytest.raises(InputError, match="depth_sigma_scale"):
+            EstimatorOptions(depth_sigma_scale=bad)
 
 
 def test_the_estimator_takes_the_checkpoints_temperature_per_input(calibrated):
     est = Estimator.from_checkpoint(calibrated, device="cpu")
-    assert est.calibration == Calibration(0.5, 2.0)
-    assert (est.temperature(False), est.temperature(True)) == (0.5, 2.0)
-    fixed = Estimator.from_checkpoint(calibrated, device="cpu", options=EstimatorOptions(temperature=1.0))
-    assert (fixed.temperature(False), fixed.temperature(True)) == (1.0, 1.0)
+    assert est.calibration == Calibration(0.5, 2.0, 0.5)
+    assert (est.temperature(False), est.temperature(True), est.depth_sigma_scale()) == (0.5, 2.0, 0.5)
+    opts = EstimatorOptions(temperature=1.0, depth_sigma_scale=2.0)
+    fixed = Estimator.from_checkpoint(calibrated, device="cpu", options=opts)
+    assert (fixed.temperature(False), fixed.temperature(True), fixed.depth_sigma_scale()) == (1.0, 1.0, 2.0)
     demo = Estimator.from_checkpoint(DEMO, device="cpu")
     assert demo.temperature(False) == demo.calibration.temperature_rgb
 
@@ -69,7 +73,46 @@ def test_the_checkpoints_temperature_is_the_distribution_it_samples(calibrated, 
 def test_an_export_keeps_the_calibration(calibrated, tmp_path):
     out = tmp_path / "exported.pt"
     export_checkpoint(calibrated, out)
-    assert read_estimator_checkpoint(out).calibration == Calibration(0.5, 2.0)
+    assert read_estimator_checkpoint(out).calibration == Calibration(0.5, 2.0, 0.5)
+
+
+def test_a_checkpoint_calibrated_before_the_depth_scale_keeps_the_refinements_sigma(tmp_path):
+    ck = load_checkpoint(resolve_checkpoint(DEMO))
+    ck["calibration"] = {"temperature_rgb": 0.35, "temperature_rgbd": 0.5}
+    path = tmp_path / "two_temperatures.pt"
+    save_checkpoint(path, ck)
+    assert read_estimator_checkpoint(path).calibration == Calibration(0.35, 0.5, 1.0)
+
+
+def test_the_depth_sigma_scale_multiplies_the_measured_sigma(calibrated, tiny_multiview_dataset):
+    # RGB-D on a rendered image: the depth prior of the checkpoint's scale 0.5 is the depth prior of scale
+    # 1 with half its σ (the same measured depth), and it narrows the samples' spread along the ray
+    ds = BopDataset(tiny_multiview_dataset)
+    rec = ds.image("test", 0, 0)
+    img, depth, dets = load_rgb(rec), load_depth(rec), ground_truth_detections(rec)
+    priors, spreads = {}, {}
+    for scale in (0.5, 1.0):
+        opts = EstimatorOptions(num_samples=64, temperature=1.0, depth_sigma_scale=scale)
+        est = Estimator.from_checkpoint(calibrated, device="cpu", options=opts, models=ds.models())
+        measure = est._depth_prior
+
+        def record(*args, measure=measure, scale=scale):
+            priors[scale] = measure(*args)
+            return priors[scale]
+
+        est._depth_prior = record
+        dists = est.predict(img, rec.camera.K, dets, depth)
+        spreads[scale] = [
+            float(np.sqrt(np.sum(np.exp(d.log_weights) * (d.samples[:, 2, 3] - d.mode[2, 3]) ** 2)))
+            for d in dists
+            if d is not None
+        ]
+    half, one = priors[0.5], priors[1.0]
+    measured = np.isfinite(one.sigma.numpy())
+    assert measured.any()
+    np.testing.assert_array_equal(half.z.numpy(), one.z.numpy())
+    np.testing.assert_allclose(half.sigma.numpy()[measured], 0.5 * one.sigma.numpy()[measured])
+    assert np.median(spreads[0.5]) < 0.8 * np.median(spreads[1.0])
 
 
 @pytest.mark.parametrize(
@@ -77,6 +120,7 @@ def test_an_export_keeps_the_calibration(calibrated, tmp_path):
     [
         ({"temperature_rgb": 0.0}, "calibration.temperature_rgb"),
         ({"temperature_rgbd": "hot"}, "calibration.temperature_rgbd"),
+        ({"depth_sigma_scale": 0.0}, "calibration.depth_sigma_scale"),
         ({"temperature": 0.5}, "calibration"),  # an unknown key: the message names it and the right ones
         ([0.5, 0.5], "calibration"),
     ],

@@ -1,18 +1,27 @@
 """Fit an estimator checkpoint's temperatures on validation scenes and write them into a copy of it.
 
 For each temperature of a grid the estimator predicts every ground-truth box of the validation images
-(RGB only, and again with the depth images), and each distribution's probability that its mode is right
-is scored against whether it is (``eprogdr.metrics.calibration``). The temperature of least log-loss —
-a proper scoring rule, so the fit rewards confidences that equal the frequencies, not merely sharp or
-broad ones — is the checkpoint's for that input (``eprogdr.estimator.temperature.Calibration``), among
-the temperatures whose Laplace covariance stays an honest error model: at least ``ELLIPSOID_FLOOR`` of
-the ground truths of the modes right by ADD(-S) < 0.1 d inside the 90 % ellipsoid. The floor is there
-for the multi-view layer, whose per-view agreement test measures each view against its own covariance
-at χ²₆ (``sceneopt.frontend.agreement``): a temperature that sharpens the confidence past it makes right
-views disagree and drops them from the fusion (``docs/model_card_estimator.md``). Where no temperature
-of the grid reaches the floor, the one whose ellipsoid holds the most is taken. The expected calibration
-error is printed beside them; a best value at one of the grid's ends is reported, since the optimum may
-lie beyond it.
+(RGB only, and again with the depth images, there for each pair of a temperature and a scale of the depth
+measurement's σ from a second grid, by default 1 alone), and each distribution's probability that its
+mode is right is scored against whether it is (``eprogdr.metrics.calibration``). The temperature (RGB-D:
+the pair) of least log-loss — a proper scoring rule, so the fit rewards confidences that equal the
+frequencies, not merely sharp or broad ones — is the checkpoint's for that input
+(``eprogdr.estimator.temperature.Calibration``), among the temperatures whose Laplace covariance stays an
+honest error model: at least ``ELLIPSOID_FLOOR`` of the ground truths of the modes right by ADD(-S) < 0.1
+d inside the 90 % ellipsoid. The floor is there for the multi-view layer, whose per-view agreement test
+measures each view against its own covariance at χ²₆ (``sceneopt.frontend.agreement``): a temperature
+that sharpens the confidence past it makes right views disagree and drops them from the fusion
+(``docs/model_card_estimator.md``). Where no temperature of the grid reaches the floor, the one whose
+ellipsoid holds the most is taken. The expected calibration error is printed beside them; a best value at
+one of the grid's ends is reported, since the optimum may lie beyond it.
+
+Why RGB-D may take two numbers: the temperature weighs the image term, the depth σ scale the depth
+term, and they act on different errors — the depth fixes the translation along the ray, the image the
+rotation, and the mode's confidence (MSSD < 0.1 d) is lost to either. The refinement's σ is the spread of
+its pixels' residuals floored at 5 mm, a guess at a sensor's noise; a grid of scales fits it to the depth
+images at hand. For the demo model on its rendered depth the fit takes 0.7, which improves the confidence
+a little and costs the fusion with unknown cameras on one held-out split, so the default grid is 1 alone
+(``docs/model_card_estimator.md``).
 
 The grid is scored by running the estimator, not by reweighting one set of samples: AMIS draws its
 proposal from the tempered distribution, so samples drawn at one temperature say little about the
@@ -39,7 +48,7 @@ from eprogdr.estimator.dataset_predict import (
     ground_truth_detections,
     ground_truth_instances,
 )
-from eprogdr.estimator.temperature import Calibration, check_temperature
+from eprogdr.estimator.temperature import Calibration, check_depth_sigma_scale, check_temperature
 from eprogdr.metrics.calibration import (
     add_s_right,
     confidence_sets,
@@ -52,6 +61,7 @@ from eprogdr.metrics.calibration import (
 )
 
 DEFAULT_TEMPERATURES = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.8, 1.0)
+DEFAULT_DEPTH_SIGMA_SCALES = (1.0,)
 ELLIPSOID_FLOOR = 0.75
 """The least share of right modes whose ground truth lies inside the 90 % ellipsoid (the lower bound of the
 project's calibration target, 0.75-0.98)."""
@@ -61,7 +71,8 @@ CALIBRATION_KEY = "calibration"
 
 @dataclass(frozen=True)
 class TemperatureScore:
-    """How the distributions at one temperature score on the validation detections."""
+    """How the distributions at one temperature (and, RGB-D, depth σ scale) score on the validation
+    detections."""
 
     temperature: float
     n: int
@@ -72,6 +83,8 @@ class TemperatureScore:
     ellipsoid_90: float
     """The share of modes right by ADD(-S) < 0.1 d whose ground truth is inside the 90 % ellipsoid (NaN:
     no such mode)."""
+    depth_sigma_scale: float = 1.0
+    """The factor on the depth measurement's σ (``Calibration.depth_sigma_scale``; 1 without depth)."""
 
     @property
     def honest(self) -> bool:
@@ -81,7 +94,8 @@ class TemperatureScore:
 
 @dataclass(frozen=True)
 class TemperatureFit:
-    """The scores of a temperature grid for RGB-only (``with_depth`` False) or RGB-D inference."""
+    """The scores of a temperature grid for RGB-only (``with_depth`` False) or RGB-D inference (a grid of
+    temperatures × depth σ scales)."""
 
     with_depth: bool
     scores: tuple[TemperatureScore, ...]
@@ -97,19 +111,33 @@ class TemperatureFit:
 
     @property
     def at_edge(self) -> bool:
-        """The best temperature is the grid's smallest or largest: the optimum may lie beyond it."""
-        ts = [s.temperature for s in self.scores]
-        return len(ts) > 1 and self.best.temperature in (min(ts), max(ts))
+        """The best temperature (or depth σ scale) is the grid's smallest or largest: the optimum may lie
+        beyond it."""
+        best = self.best
+        for value in (lambda s: s.temperature, lambda s: s.depth_sigma_scale):
+            grid = {value(s) for s in self.scores}
+            if len(grid) > 1 and value(best) in (min(grid), max(grid)):
+                return True
+        return False
+
+
+def _check_grid(values: Sequence[float], check, what: str, field: str) -> tuple[float, ...]:
+    grid = tuple(sorted(check(v, field) for v in values))
+    if not grid:
+        raise InputError(f"expected at least one {what}", field=field)
+    if len(set(grid)) != len(grid):
+        raise InputError(f"expected distinct {what}s, got {list(values)}", field=field)
+    return grid
 
 
 def check_temperatures(temperatures: Sequence[float], field: str = "temperatures") -> tuple[float, ...]:
     """A grid of distinct temperatures in [0.001, 1000], sorted; InputError naming ``field``."""
-    ts = tuple(sorted(check_temperature(t, field) for t in temperatures))
-    if not ts:
-        raise InputError("expected at least one temperature", field=field)
-    if len(set(ts)) != len(ts):
-        raise InputError(f"expected distinct temperatures, got {list(temperatures)}", field=field)
-    return ts
+    return _check_grid(temperatures, check_temperature, "temperature", field)
+
+
+def check_depth_sigma_scales(scales: Sequence[float], field: str = "depth_sigma_scales") -> tuple[float, ...]:
+    """A grid of distinct depth σ scales in [0.01, 100], sorted; InputError naming ``field``."""
+    return _check_grid(scales, check_depth_sigma_scale, "depth sigma scale", field)
 
 
 def check_scenes(dataset: BopDataset, split: str, scene_ids: Sequence[int], field: str = "scenes") -> None:
@@ -148,28 +176,32 @@ def score_temperatures(
     temperatures: Sequence[float] = DEFAULT_TEMPERATURES,
     *,
     with_depth: bool = False,
+    depth_sigma_scales: Sequence[float] = DEFAULT_DEPTH_SIGMA_SCALES,
     on_image: Callable[[int, int], None] | None = None,
 ) -> TemperatureFit:
     """Score each temperature on the ground-truth boxes of the scenes ``scene_ids`` of ``split``.
 
-    estimator: an ``eprogdr.estimator.Estimator`` (not changed: each temperature runs on a copy whose
-    ``options.temperature`` is set). with_depth: predict with each image's depth (every image must have
-    one). Detections whose correspondences give no valid pose have no mode and are left out.
-    on_image(done, total): progress after each image.
+    estimator: an ``eprogdr.estimator.Estimator`` (not changed: each grid point runs on a copy whose
+    ``options.temperature`` and ``options.depth_sigma_scale`` are set). with_depth: predict with each
+    image's depth (every image must have one), at every pair of a temperature and one of
+    ``depth_sigma_scales`` (not used without depth). Detections whose correspondences give no valid pose
+    have no mode and are left out. on_image(done, total): progress after each image.
     """
     temperatures = check_temperatures(temperatures)
+    scales = check_depth_sigma_scales(depth_sigma_scales) if with_depth else (1.0,)
     check_scenes(dataset, split, scene_ids)
     geoms = confidence_sets(dataset.models(), dataset.eval_models())
+    grid = [(t, s) for t in temperatures for s in scales]
     ests = []
-    for t in temperatures:
+    for t, s in grid:
         est = copy.copy(estimator)
-        est.options = dataclasses.replace(estimator.options, temperature=t)
+        est.options = dataclasses.replace(estimator.options, temperature=t, depth_sigma_scale=s)
         ests.append(est)
     records = [r for s in scene_ids for r in dataset.scene(split, s).images.values()]
-    confidence: list[list[float]] = [[] for _ in temperatures]
-    correct: list[list[bool]] = [[] for _ in temperatures]
-    distance2: list[list[float]] = [[] for _ in temperatures]
-    add_right: list[list[bool]] = [[] for _ in temperatures]
+    confidence: list[list[float]] = [[] for _ in grid]
+    correct: list[list[bool]] = [[] for _ in grid]
+    distance2: list[list[float]] = [[] for _ in grid]
+    add_right: list[list[bool]] = [[] for _ in grid]
     for k, rec in enumerate(records):
         dets = ground_truth_detections(rec, estimator.obj_ids)
         gts = ground_truth_instances(rec, estimator.obj_ids)  # the instances of the boxes, in order
@@ -198,7 +230,9 @@ def score_temperatures(
         if on_image is not None:
             on_image(k + 1, len(records))
     scores = []
-    for t, conf, right, d2, near in zip(temperatures, confidence, correct, distance2, add_right, strict=True):
+    for (t, scale), conf, right, d2, near in zip(
+        grid, confidence, correct, distance2, add_right, strict=True
+    ):
         c, y, d2, near = (
             np.asarray(conf),
             np.asarray(right, dtype=bool),
@@ -222,6 +256,7 @@ def score_temperatures(
                 float(c.mean()),
                 float(y.mean()),
                 inside,
+                scale,
             )
         )
     return TemperatureFit(with_depth, tuple(scores))

@@ -166,10 +166,17 @@ def calibrate_command(
     temperatures: str | None = typer.Option(
         None, "--temperatures", help="The temperature grid, comma-separated (default 0.15 ... 1)."
     ),
+    depth_sigma_scales: str | None = typer.Option(
+        None,
+        "--depth-sigma-scales",
+        help="A grid of factors on the depth measurement's sigma to fit with the RGB-D temperature, "
+        "comma-separated, e.g. 0.35,0.5,0.7,1 (default 1: the refinement's own sigma).",
+    ),
     depth: bool = typer.Option(
         True,
         "--depth/--no-depth",
-        help="Also fit the RGB-D temperature on the depth images (without: RGB-D keeps the checkpoint's).",
+        help="Also fit the RGB-D temperature and depth sigma scale on the depth images (without: RGB-D keeps "
+        "the checkpoint's).",
         metavar="",
     ),
     samples: int = typer.Option(512, "--samples", help="Pose samples per detection (AMIS)."),
@@ -177,15 +184,17 @@ def calibrate_command(
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if available)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file.", metavar=""),
 ) -> None:
-    """Fit the estimator's temperatures (RGB-only and RGB-D) on validation scenes and write a copy of the
-    checkpoint that carries them."""
+    """Fit the estimator's temperatures (RGB-only and RGB-D) and its depth sigma scale on validation scenes
+    and write a copy of the checkpoint that carries them."""
     from dataclasses import replace
 
     from rich.table import Table
 
     from eprogdr.estimator.calibrate import (
+        DEFAULT_DEPTH_SIGMA_SCALES,
         DEFAULT_TEMPERATURES,
         ELLIPSOID_FLOOR,
+        check_depth_sigma_scales,
         check_scenes,
         check_temperatures,
         checkpoint_validation_scenes,
@@ -200,6 +209,12 @@ def calibrate_command(
         check_output(out, inputs={"--estimator": src}, dataset=dataset, overwrite=overwrite)
         grid = DEFAULT_TEMPERATURES if temperatures is None else parse_numbers(temperatures, "--temperatures")
         grid = check_temperatures(grid, "--temperatures")
+        scales = (
+            DEFAULT_DEPTH_SIGMA_SCALES
+            if depth_sigma_scales is None
+            else parse_numbers(depth_sigma_scales, "--depth-sigma-scales")
+        )
+        scales = check_depth_sigma_scales(scales, "--depth-sigma-scales")
         ds = BopDataset(dataset)
         if scenes is None:
             split, scene_ids = checkpoint_validation_scenes(src, ds, split)
@@ -222,21 +237,27 @@ def calibrate_command(
                     scene_ids,
                     grid,
                     with_depth=with_depth,
+                    depth_sigma_scales=scales,
                     on_image=lambda k, n, task=task: progress.update(task, completed=k, total=n),
                 )
         calibration = replace(est.calibration, temperature_rgb=fits[False].best.temperature)
         if depth:
-            calibration = replace(calibration, temperature_rgbd=fits[True].best.temperature)
+            best = fits[True].best
+            calibration = replace(
+                calibration, temperature_rgbd=best.temperature, depth_sigma_scale=best.depth_sigma_scale
+            )
         write_calibrated(src, out, calibration)
     for fit in fits.values():
         name = "RGB-D" if fit.with_depth else "RGB"
         table = Table(title=f"{name}: temperature fit on scenes {list(scene_ids)} of {split!r}")
-        for col in ("T", "log-loss", "ECE", "mean confidence", "accuracy", "90% ellipsoid"):
+        cols = ("T", "depth sigma x") if fit.with_depth else ("T",)
+        for col in (*cols, "log-loss", "ECE", "mean confidence", "accuracy", "90% ellipsoid"):
             table.add_column(col, justify="right")
         for s in fit.scores:
-            best = " *" if s.temperature == fit.best.temperature else ""
+            best = " *" if s == fit.best else ""
             table.add_row(
                 f"{s.temperature:g}",
+                *((f"{s.depth_sigma_scale:g}",) if fit.with_depth else ()),
                 f"{s.log_loss:.3f}{best}",
                 f"{s.ece:.3f}",
                 f"{s.mean_confidence:.3f}",
@@ -244,22 +265,22 @@ def calibrate_command(
                 f"{s.ellipsoid_90:.3f}" + ("" if s.honest else " <"),
             )
         table.caption = (
-            "* the fit: least log-loss among temperatures whose 90% ellipsoid holds >= "
+            "* the fit: least log-loss among the grid points whose 90% ellipsoid holds >= "
             f"{ELLIPSOID_FLOOR:g} of the modes right by ADD(-S) < 0.1 d (< below it)"
         )
         console.print(table)
     for fit in fits.values():
         if fit.at_edge:
             console.print(
-                f"{'RGB-D' if fit.with_depth else 'RGB'}: the best temperature is at the grid's end; widen "
-                "--temperatures",
+                f"{'RGB-D' if fit.with_depth else 'RGB'}: the best temperature or depth sigma scale is at "
+                "the grid's end; widen --temperatures or --depth-sigma-scales",
                 style="yellow",
                 markup=False,
                 highlight=False,
             )
     console.print(
-        f"temperature RGB {calibration.temperature_rgb:g}, RGB-D {calibration.temperature_rgbd:g} "
-        f"({fits[False].scores[0].n} detections) -> {out}",
+        f"temperature RGB {calibration.temperature_rgb:g}, RGB-D {calibration.temperature_rgbd:g}, "
+        f"depth sigma x {calibration.depth_sigma_scale:g} ({fits[False].scores[0].n} detections) -> {out}",
         markup=False,
         highlight=False,
     )

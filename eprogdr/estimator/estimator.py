@@ -39,7 +39,7 @@ from eprogdr.devices import resolve_device
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.estimator.depth_refine import depth_refine_translation
-from eprogdr.estimator.temperature import Calibration, check_temperature
+from eprogdr.estimator.temperature import Calibration, check_depth_sigma_scale, check_temperature
 from eprogdr.geometry import check_intrinsics
 from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.config import PnPConfig, solver_options
@@ -68,6 +68,8 @@ class EstimatorOptions:
     depth_refine_iterations / depth_refine_threshold: GDRNPP's depth refinement (with a depth image).
     depth_sigma_min: metres, the least standard deviation of a refined depth (sensor noise and the
     depth of the surface the mesh and the sensor disagree on).
+    depth_sigma_scale: the factor on that standard deviation (after the floor); None (the default) takes
+    the checkpoint's, fitted with its RGB-D temperature (``eprogdr calibrate``; 1 where it has none).
     max_batch: RoIs per network forward. seed: AMIS generator seed (results are reproducible).
     temperature: the distribution is ∝ exp(−cost / temperature) (temperature scaling, Guo et al., ICML
     2017); None (the default) takes the checkpoint's, fitted on validation scenes for RGB-only and for
@@ -90,6 +92,7 @@ class EstimatorOptions:
     max_batch: int = 64
     seed: int = 0
     temperature: float | None = None
+    depth_sigma_scale: float | None = None
     on_invalid: Literal["none", "raise"] = "none"
 
     def __post_init__(self) -> None:
@@ -107,6 +110,8 @@ class EstimatorOptions:
             raise InputError(f"expected a number > 0, got {self.depth_sigma_min!r}", field="depth_sigma_min")
         if self.temperature is not None:
             check_temperature(self.temperature, "temperature")
+        if self.depth_sigma_scale is not None:
+            check_depth_sigma_scale(self.depth_sigma_scale, "depth_sigma_scale")
         if self.on_invalid not in ("none", "raise"):
             raise InputError(f"expected 'none' or 'raise', got {self.on_invalid!r}", field="on_invalid")
 
@@ -139,7 +144,7 @@ class Estimator:
         calibration: Calibration = Calibration(),
     ):
         """pnp: the EPro-PnP cost the network was trained under (the checkpoint's; ``PnPConfig``).
-        calibration: the checkpoint's temperatures (``options.temperature`` None takes them)."""
+        calibration: the checkpoint's temperatures and depth σ scale (the options' None takes them)."""
         device = resolve_device(device)
         self.model = model.eval().to(device)
         self.obj_ids = tuple(int(o) for o in obj_ids)
@@ -302,6 +307,12 @@ class Estimator:
             return float(self.options.temperature)
         return self.calibration.temperature(with_depth)
 
+    def depth_sigma_scale(self) -> float:
+        """The factor on the depth measurement's σ: ``options.depth_sigma_scale``, else the checkpoint's."""
+        if self.options.depth_sigma_scale is not None:
+            return float(self.options.depth_sigma_scale)
+        return self.calibration.depth_sigma_scale
+
     @torch.no_grad()
     def forward(
         self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection], *, with_depth: bool = False
@@ -427,7 +438,8 @@ class Estimator:
 
     def _depth_prior(self, out: NetworkOutput, batch, cands, depth, K, crops, mask, detections) -> DepthPrior:
         """Each RoI's depth, measured at its image-only mode (the one ``pose_distribution`` starts from)
-        by GDRNPP's refinement against the depth image; σ = inf where it measured nothing."""
+        by GDRNPP's refinement against the depth image, σ times :meth:`depth_sigma_scale`; σ = inf where
+        it measured nothing."""
         o, R = self.options, self.model.config.output_res
         sol = posterior_mode(
             out.x3d,
@@ -457,7 +469,7 @@ class Estimator:
                 sigma_min=o.depth_sigma_min,
             )
             z[i] += ref.dt[2]
-            sigma[i] = ref.sigma
+            sigma[i] = ref.sigma * self.depth_sigma_scale()
         return DepthPrior(torch.from_numpy(z), torch.from_numpy(sigma))
 
     # ------------------------------------------------------------------------------ DistributionSource
