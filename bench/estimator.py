@@ -19,11 +19,12 @@ the calibration of the phase-2 distributions, training and inference speed. One 
   (t_z <= 0) and at more than 3 m, the median distance of the heaviest sample from the mode, and the
   share of detections whose weighted median depth lies within the samples' own depth spread (weighted
   standard deviation) of the mode's depth.
-- Rotations (RGB only and RGB-D), medians over detections, up to symmetry: the mode's error against
-  the median error its Laplace covariance predicts and the samples' weighted median angle from the
-  mode, and the share of right modes inside the 90 % ellipsoid: whether the core or the samples are
-  off when the confidence is. Phase 2 runs at its checkpoint's temperatures and depth σ scale (``eprogdr
-  calibrate``); ``--temperature`` and ``--depth-sigma-scale`` override them (``EstimatorOptions``).
+- Rotations (RGB only and RGB-D), medians over detections, up to symmetry: the mode's error against the
+  median error its Laplace covariance predicts and the samples' weighted median angle from the mode, and
+  the share of right modes inside the 90 % ellipsoid (right by ADD(-S), and by MSSD < 0.1 d as the
+  confidence counts it): whether the core or the samples are off when the confidence is. Phase 2 runs at
+  its checkpoint's temperatures and depth σ scale (``eprogdr calibrate``); ``--temperature`` and
+  ``--depth-sigma-scale`` override them (``EstimatorOptions``).
 - Speed: training images/s per phase (recorded in each checkpoint); inference ms per RoI of
   ``Estimator.predict`` (crops, network, initial pose, LM, ``--num-samples`` AMIS samples), image loading
   excluded, at ``--threads`` torch threads.
@@ -117,6 +118,9 @@ def _summary(rows: list[dict]) -> dict:
            for k in ("rot_error", "rot_core", "rot_samples")},
         "ellipsoid_90_right": float(np.mean([r["ell"] <= chi2.ppf(0.9, 6) for r in rows if r["right"]]))
         if any(r["right"] for r in rows) else float("nan"),
+        # the same over the modes right by MSSD < 0.1 d under the declared symmetries (the ECE's "right")
+        "ellipsoid_90_correct": float(np.mean([r["ell"] <= chi2.ppf(0.9, 6) for r in rows if r["correct"]]))
+        if any(r["correct"] for r in rows) else float("nan"),
     }
 
 
@@ -261,13 +265,15 @@ def report(res: dict, console: Console) -> dict:
                f"depth sigma x {res['temperature']['depth_sigma_scale']:g})")
     t5.caption = ("medians over detections, degrees, up to symmetry: the mode's error; the median error the "
                   "Laplace covariance predicts (1.538 σ per axis); the samples' weighted median angle from "
-                  "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d) inside it")
-    for col in ("input", "mode error", "core predicts", "samples", "90% ellipsoid"):
+                  "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d; MSSD < 0.1d, the ECE's "
+                  "right) inside it")
+    for col in ("input", "mode error", "core predicts", "samples", "90% ellipsoid", "90% ell. (MSSD right)"):
         t5.add_column(col, justify="right")
     for name, d in (("RGB", dep["rgb"]), ("RGB-D", dep["rgbd"])):
         if d["n"]:
             t5.add_row(name, f"{d['rot_error_median']:.1f}", f"{d['rot_core_median']:.1f}",
-                       f"{d['rot_samples_median']:.1f}", f"{d['ellipsoid_90_right']:.3f}")
+                       f"{d['rot_samples_median']:.1f}", f"{d['ellipsoid_90_right']:.3f}",
+                       f"{d['ellipsoid_90_correct']:.3f}")
     console.print(t5)
     o1, o2 = s1.overall, s2.overall
     mm = (o2.ar_mssd + o2.ar_mspd) / 2

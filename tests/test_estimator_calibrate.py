@@ -49,6 +49,9 @@ def test_sharper_distributions_put_more_weight_on_their_mode(dataset):
     # the error model broadens with the temperature
     inside = [s.ellipsoid_90 for s in fit.scores]
     assert inside[0] <= inside[1] <= inside[2]
+    # the same over the MSSD-right modes, a subset of the ADD(-S)-right ones here
+    inside_mssd = [s.ellipsoid_90_mssd for s in fit.scores]
+    assert inside_mssd[0] <= inside_mssd[1] <= inside_mssd[2]
     assert fit.best.honest and fit.best == min((s for s in fit.scores if s.honest), key=lambda s: s.log_loss)
     assert {s.depth_sigma_scale for s in fit.scores} == {1.0}  # RGB only: no depth term to scale
 
@@ -154,6 +157,7 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
     r = runner.invoke(app, args, terminal_width=200)
     assert r.exit_code == 0, r.output
     assert "RGB: temperature fit on scenes [0]" in r.output and "RGB-D: temperature fit" in r.output
+    assert "MSSD-right" in r.output
     cal = read_estimator_checkpoint(out).calibration
     assert cal.temperature_rgb in (0.5, 2.0) and cal.temperature_rgbd in (0.5, 2.0)
     assert cal.depth_sigma_scale in (0.5, 1.0)

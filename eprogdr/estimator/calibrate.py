@@ -85,6 +85,10 @@ class TemperatureScore:
     no such mode)."""
     depth_sigma_scale: float = 1.0
     """The factor on the depth measurement's σ (``Calibration.depth_sigma_scale``; 1 without depth)."""
+    ellipsoid_90_mssd: float = float("nan")
+    """The same share over the modes right by MSSD < 0.1 d, the confidence's "right" (NaN: none). Printed
+    beside the floor, not used by it: ADD(-S) also counts modes that are close on average but wrong under
+    the object's declared symmetries, which the fusion still gains from."""
 
     @property
     def honest(self) -> bool:
@@ -247,6 +251,7 @@ def score_temperatures(
                 path=dataset.split_dir(split),
             )
         inside = float(np.mean(inside_ellipsoid(d2[near]))) if near.any() else float("nan")
+        inside_mssd = float(np.mean(inside_ellipsoid(d2[y]))) if y.any() else float("nan")
         scores.append(
             TemperatureScore(
                 t,
@@ -257,6 +262,7 @@ def score_temperatures(
                 float(y.mean()),
                 inside,
                 scale,
+                inside_mssd,
             )
         )
     return TemperatureFit(with_depth, tuple(scores))

@@ -250,23 +250,26 @@ def calibrate_command(
     for fit in fits.values():
         name = "RGB-D" if fit.with_depth else "RGB"
         table = Table(title=f"{name}: temperature fit on scenes {list(scene_ids)} of {split!r}")
-        cols = ("T", "depth sigma x") if fit.with_depth else ("T",)
-        for col in (*cols, "log-loss", "ECE", "mean confidence", "accuracy", "90% ellipsoid"):
+        scaled = fit.with_depth and len(scales) > 1  # a one-value scale grid is not a column
+        cols = ("T", "depth sigma x") if scaled else ("T",)
+        for col in (*cols, "log-loss", "ECE", "mean confidence", "accuracy", "90% ellipsoid", "MSSD-right"):
             table.add_column(col, justify="right")
         for s in fit.scores:
             best = " *" if s == fit.best else ""
             table.add_row(
                 f"{s.temperature:g}",
-                *((f"{s.depth_sigma_scale:g}",) if fit.with_depth else ()),
+                *((f"{s.depth_sigma_scale:g}",) if scaled else ()),
                 f"{s.log_loss:.3f}{best}",
                 f"{s.ece:.3f}",
                 f"{s.mean_confidence:.3f}",
                 f"{s.accuracy:.3f}",
                 f"{s.ellipsoid_90:.3f}" + ("" if s.honest else " <"),
+                f"{s.ellipsoid_90_mssd:.3f}",
             )
         table.caption = (
             "* the fit: least log-loss among the grid points whose 90% ellipsoid holds >= "
-            f"{ELLIPSOID_FLOOR:g} of the modes right by ADD(-S) < 0.1 d (< below it)"
+            f"{ELLIPSOID_FLOOR:g} of the modes right by ADD(-S) < 0.1 d (< below it); MSSD-right: the "
+            "same share over the modes right by MSSD < 0.1 d (printed, not used)"
         )
         console.print(table)
     for fit in fits.values():
