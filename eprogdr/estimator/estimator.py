@@ -69,7 +69,7 @@ class EstimatorOptions:
     depth_sigma_min: metres, the least standard deviation of a refined depth (sensor noise and the
     depth of the surface the mesh and the sensor disagree on).
     depth_sigma_scale: the factor on that standard deviation (after the floor); None (the default) takes
-    the checkpoint's, fitted with its RGB-D temperature (``eprogdr calibrate``; 1 where it has none).
+    the checkpoint's (``eprogdr calibrate --depth-sigma-scales`` fits it; 1 where it has none).
     max_batch: RoIs per network forward. seed: AMIS generator seed (results are reproducible).
     temperature: the distribution is ∝ exp(−cost / temperature) (temperature scaling, Guo et al., ICML
     2017); None (the default) takes the checkpoint's, fitted on validation scenes for RGB-only and for
