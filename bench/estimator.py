@@ -55,6 +55,7 @@ from eprogdr.metrics.calibration import (
     confidence_sets,
     ellipsoid_distance2,
     expected_calibration_error,
+    inside_ellipsoid,
     mode_confidence,
     mode_correct,
 )
@@ -102,6 +103,12 @@ def _depth_and_confidence(dist, T_gt, geom: ConfidenceSet) -> dict:
     }
 
 
+def _inside_90(rows: list[dict], key: str) -> float:
+    """The share of the rows flagged ``key`` whose ground truth lies inside the 90 % ellipsoid (NaN: none)."""
+    d2 = [r["ell"] for r in rows if r[key]]
+    return float(np.mean(inside_ellipsoid(d2))) if d2 else float("nan")
+
+
 def _summary(rows: list[dict]) -> dict:
     conf = np.array([r["confidence"] for r in rows])
     correct = np.array([r["correct"] for r in rows], dtype=float)
@@ -116,11 +123,9 @@ def _summary(rows: list[dict]) -> dict:
         "median_agrees": float(np.mean([r["median_agrees"] for r in rows])) if rows else float("nan"),
         **{f"{k}_median": float(np.median([r[k] for r in rows])) if rows else float("nan")
            for k in ("rot_error", "rot_core", "rot_samples")},
-        "ellipsoid_90_right": float(np.mean([r["ell"] <= chi2.ppf(0.9, 6) for r in rows if r["right"]]))
-        if any(r["right"] for r in rows) else float("nan"),
+        "ellipsoid_90_right": _inside_90(rows, "right"),
         # the same over the modes right by MSSD < 0.1 d under the declared symmetries (the ECE's "right")
-        "ellipsoid_90_correct": float(np.mean([r["ell"] <= chi2.ppf(0.9, 6) for r in rows if r["correct"]]))
-        if any(r["correct"] for r in rows) else float("nan"),
+        "ellipsoid_90_correct": _inside_90(rows, "correct"),
     }
 
 

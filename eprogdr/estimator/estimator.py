@@ -452,6 +452,7 @@ class Estimator:
         )
         modes = sol.T_cam_obj.double().cpu().numpy()
         z, sigma = modes[:, 2, 3].copy(), np.full(len(detections), np.inf)
+        scale = self.depth_sigma_scale()
         for i, det in enumerate(detections):
             if not bool(sol.valid[i]):
                 continue
@@ -469,7 +470,7 @@ class Estimator:
                 sigma_min=o.depth_sigma_min,
             )
             z[i] += ref.dt[2]
-            sigma[i] = ref.sigma * self.depth_sigma_scale()
+            sigma[i] = ref.sigma * scale
         return DepthPrior(torch.from_numpy(z), torch.from_numpy(sigma))
 
     # ------------------------------------------------------------------------------ DistributionSource
