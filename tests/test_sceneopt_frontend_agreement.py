@@ -178,4 +178,4 @@ def test_support_policy_options_are_checked():
         SupportPolicy(level=1.0)
     with pytest.raises(InputError, match="fallback_score_scale"):
         SupportPolicy(fallback_score_scale=0.0)
-    assert SupportPolicy().threshold == pytest.approx(16.812, abs=1e-3)
+    assert SupportPolicy().threshold == pytest.approx(22.458, abs=1e-3)

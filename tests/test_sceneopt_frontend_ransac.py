@@ -17,6 +17,7 @@ from scipy.sparse.csgraph import connected_components, shortest_path
 
 import sceneopt.frontend.ransac as ransac
 from eprogdr.errors import InputError
+from eprogdr.geometry import invert_pose, make_pose, se3_log, so3_exp
 from eprogdr.simulate import SimulatorConfig, simulate_distributions
 from sceneopt.frontend.components import make_detection
 from sceneopt.frontend.ransac import (
@@ -231,3 +232,54 @@ def _translated(T: np.ndarray, dt: np.ndarray) -> np.ndarray:
     T = T.copy()
     T[:3, 3] += dt
     return T
+
+
+def test_weighted_rigid_fit_recovers_the_motion_and_ignores_what_weighs_nothing():
+    rng = np.random.default_rng(3)
+    T = make_pose(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    src = rng.normal(size=(12, 3))
+    dst = src @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(ransac._weighted_rigid_fit(src, dst, np.ones(12)), T, atol=1e-12)
+    dst[0] += 5.0  # a wild point without weight leaves the fit where the others put it
+    w = np.ones(12)
+    w[0] = 0.0
+    np.testing.assert_allclose(ransac._weighted_rigid_fit(src, dst, w), T, atol=1e-12)
+
+
+def _perturbed(T: np.ndarray, rng: np.random.Generator, rot: float, trans: float) -> np.ndarray:
+    return T @ make_pose(so3_exp(rng.normal(scale=rot, size=3)), rng.normal(scale=trans, size=3))
+
+
+def test_the_refit_to_every_inlier_beats_the_one_match_hypothesis():
+    # LO-RANSAC: each detection of view 1 is off by its own ~2 degrees and ~5 mm. A hypothesis is
+    # one match's relative pose, so it carries that match's error; the least-squares refit to every
+    # inlier averages them. The cap on the gate is lifted so the same inliers are found either way.
+    ds, dets, syms, corners = _scene_detections(2, [1, 2, 3, 4, 5, 6])
+    gt = make_dataset({1: [1, 2, 3, 4, 5, 6]}, n_views=2)
+    rng = np.random.default_rng(0)
+    a = [d for d in dets if d.view_id == 0]
+    b = [
+        dataclasses.replace(
+            d,
+            components=tuple(
+                dataclasses.replace(c, T_cam_obj=_perturbed(c.T_cam_obj, rng, 0.035, 0.005))
+                for c in d.components
+            ),
+        )
+        for d in dets
+        if d.view_id == 1
+    ]
+    T_gt = invert_pose(gt.scenes[1].images[0].camera.T_world_cam) @ gt.scenes[1].images[1].camera.T_world_cam
+
+    def error(link) -> float:
+        return float(np.linalg.norm(se3_log(invert_pose(T_gt) @ link.T_cama_camb)))
+
+    lifted = dict(max_gate=0.5, gate_sigmas=0.0, threshold=0.5)
+    one = ransac.ransac_pair(a, b, syms, corners, RansacOptions(refit_rounds=0, **lifted))
+    refit = ransac.ransac_pair(a, b, syms, corners, RansacOptions(**lifted))
+    assert one.n_inliers == refit.n_inliers == 6
+    assert error(refit) < 0.5 * error(one)
+    assert RansacOptions().refit_rounds > 0  # on by default
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError, match="refit_rounds"):
+            RansacOptions(refit_rounds=bad)

@@ -15,7 +15,8 @@ box centres (mean_i ‖x_i‖ ≥ ‖mean_i x_i‖, minus how far a symmetry mov
 distance over symmetries and corners is computed for few pairs. Inliers are made one-to-one at
 the detection level greedily in increasing distance (exactly for the best hypotheses by an upper
 bound); the score is (n_inliers, −Σ distance). A pair is linked with ≥ 3 inliers, or ≥ 1 when both
-views carry a camera prior (whose relative pose is then also a hypothesis). Written here in NumPy
+views carry a camera prior (whose relative pose is then also a hypothesis). The winning hypothesis is
+then refitted to all its inliers at once (LO-RANSAC, ``_refit``). Written here in NumPy
 because CosyPose's implementation is C++/CUDA tied to its own tensors.
 
 Which pairs (``select_pairs``): matching every pair is O(V²) RANSACs, each a few tens of ms, which
@@ -35,6 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from eprogdr.errors import InputError
 from eprogdr.geometry import invert_pose
@@ -62,7 +64,8 @@ class RansacOptions:
     (3, CosyPose); min_inliers_with_prior: when both views have a camera prior. max_hypotheses per view pair;
     n_exact: hypotheses re-scored with the exact one-to-one matching; seed: for the subset.
     max_neighbours: views each view is matched with (its best-sharing ones, see ``select_pairs``);
-    None matches every pair that shares enough labels."""
+    None matches every pair that shares enough labels. refit_rounds: least-squares refits of the winning
+    hypothesis to its inliers (LO-RANSAC, ``_refit``; 0: the hypothesis as drawn)."""
 
     threshold: float = 0.02
     gate_sigmas: float = 2.5
@@ -73,6 +76,7 @@ class RansacOptions:
     n_exact: int = 16
     seed: int = 0
     max_neighbours: int | None = 8
+    refit_rounds: int = 3
 
     def __post_init__(self) -> None:
         if not self.max_gate >= self.threshold:
@@ -82,6 +86,9 @@ class RansacOptions:
         k = self.max_neighbours
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
             raise InputError(f"expected a positive integer or None, got {k!r}", field="max_neighbours")
+        r = self.refit_rounds
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise InputError(f"expected an integer >= 0, got {r!r}", field="refit_rounds")
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,7 +282,90 @@ def _ransac_candidates(
     if best is None or best_key[0] < min_inl:
         return None
     h, matches = best
-    return PairLink(view_a, view_b, H[h], tuple(matches))
+    T_ab = H[h]
+    if options.refit_rounds:
+        T_ab, matches = _refit(T_ab, ca, cb, ma, mb, gate, symmetries, corners, options.refit_rounds)
+    return PairLink(view_a, view_b, T_ab, tuple(matches))
+
+
+def _inliers(
+    T_ab: np.ndarray,
+    ca: _Candidates,
+    cb: _Candidates,
+    ma: np.ndarray,
+    mb: np.ndarray,
+    gate: np.ndarray,
+    symmetries: Mapping[int, np.ndarray],
+    corners: Mapping[int, np.ndarray],
+) -> tuple[list[tuple[int, int, float]], list[tuple[int, int, int]]]:
+    """One hypothesis' one-to-one inliers among the tentative matches (ma, mb): the detection-level
+    matches (as ``PairLink.matches``) and, for each, (candidate in a, candidate in b, symmetry index)."""
+    dist = np.full(len(ma), np.inf)
+    sym = np.zeros(len(ma), dtype=np.int64)
+    labels = ca.label[ma]
+    for label in np.unique(labels):
+        sel = labels == label
+        dist[sel], sym[sel] = symmetric_distance(
+            ca.T[ma[sel]], T_ab @ cb.T[mb[sel]], corners[int(label)], symmetries[int(label)]
+        )
+    inl = np.flatnonzero(dist <= gate)
+    matches = _greedy_one_to_one(ca.det[ma[inl]], cb.det[mb[inl]], dist[inl])
+    # the greedy pass keeps, per detection pair, its closest candidate pair: find which one it was
+    best: dict[tuple[int, int], int] = {}
+    for k in inl[np.argsort(dist[inl], kind="stable")]:
+        best.setdefault((int(ca.det[ma[k]]), int(cb.det[mb[k]])), int(k))
+    which = [best[(a, b)] for a, b, _ in matches]
+    return matches, [(int(ma[k]), int(mb[k]), int(sym[k])) for k in which]
+
+
+def _refit(
+    T_ab: np.ndarray,
+    ca: _Candidates,
+    cb: _Candidates,
+    ma: np.ndarray,
+    mb: np.ndarray,
+    gate: np.ndarray,
+    symmetries: Mapping[int, np.ndarray],
+    corners: Mapping[int, np.ndarray],
+    rounds: int,
+) -> tuple[np.ndarray, list[tuple[int, int, float]]]:
+    """Local optimisation of the winning hypothesis (LO-RANSAC: Chum, Matas and Kittler, DAGM 2003):
+    T_ab is refitted to all its inliers at once, the weighted least-squares rigid motion taking
+    each inlier's box corners in b (T_bβ X) onto their symmetric copy in a (T_aα S* X), weights
+    1 / (σ_a² + σ_b²), and the inliers are found again; a refit is kept while it has at least as
+    many inliers. Why: a hypothesis is one match's relative pose, so it carries that one pair's
+    rotation error (degrees), which moves every other object in the view by centimetres and sets
+    the solver off from a basin the sharper distributions may not reach; the fit averages the
+    errors of every inlier."""
+    matches, cands = _inliers(T_ab, ca, cb, ma, mb, gate, symmetries, corners)
+    for _ in range(rounds):
+        src, dst, w = [], [], []
+        for i, j, s in cands:
+            X = corners[int(ca.label[i])]
+            S = symmetries[int(ca.label[i])][s]
+            dst.append(X @ (ca.T[i] @ S)[:3, :3].T + (ca.T[i] @ S)[:3, 3])
+            src.append(X @ cb.T[j][:3, :3].T + cb.T[j][:3, 3])
+            w.append(np.full(len(X), 1.0 / max(ca.sigma[i] ** 2 + cb.sigma[j] ** 2, 1e-12)))
+        T_new = _weighted_rigid_fit(np.concatenate(src), np.concatenate(dst), np.concatenate(w))
+        new_matches, new_cands = _inliers(T_new, ca, cb, ma, mb, gate, symmetries, corners)
+        if len(new_matches) < len(matches):
+            break
+        T_ab, matches, cands = T_new, new_matches, new_cands
+    return T_ab, matches
+
+
+def _weighted_rigid_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """T (4, 4) minimising Σ w ‖R src + t − dst‖² (src, dst: (N, 3); w: (N,)): Kabsch on the
+    weighted centroids, the rotation by scipy's ``Rotation.align_vectors``."""
+    w = w / w.sum()
+    c_src, c_dst = w @ src, w @ dst
+    if len(src) < 3 or np.allclose(src - c_src, 0.0):
+        R = np.eye(3)
+    else:
+        R = Rotation.align_vectors(dst - c_dst, src - c_src, weights=w)[0].as_matrix()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, c_dst - R @ c_src
+    return T
 
 
 class _UnionFind:

@@ -24,12 +24,17 @@ class SupportPolicy:
     """min_views: an object is fused when at least this many views support it (1: every object,
     a lone detection included, reports its solved pose). level: a detection supports the fused
     pose when it lies inside the level-``level`` region of one of its mixture components (squared
-    Mahalanobis ≤ the χ²₆ quantile, symmetry-aware; 0.99: 16.8). fallback_score_scale: a
+    Mahalanobis ≤ the χ²₆ quantile, symmetry-aware; 0.999: 22.5). 0.999 is the level re-association
+    detaches at (``PipelineOptions.mahalanobis_threshold``), so a detection that re-association keeps in
+    its object also counts as its support; at 0.99 (16.8) such detections dissented. Measured on a
+    tuning split (``bench/pipeline.py``, seed 4242, the shipped demo models, sum over GT/detector boxes
+    x RGB/RGB-D x known/unknown cameras of the fused-minus-single AR): 0.99 +1.403, 0.999 +1.462,
+    0.9999 +1.466; every cell gains or holds. fallback_score_scale: a
     dissenting view's own row gets its detection score times this (ranked below the fused rows of
     its image; BOP scores stay in [0, 1])."""
 
     min_views: int = 2
-    level: float = 0.99
+    level: float = 0.999
     fallback_score_scale: float = 0.5
 
     def __post_init__(self) -> None:
