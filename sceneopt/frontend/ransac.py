@@ -336,7 +336,11 @@ def _refit(
     many inliers. Why: a hypothesis is one match's relative pose, so it carries that one pair's
     rotation error (degrees), which moves every other object in the view by centimetres and sets
     the solver off from a basin the sharper distributions may not reach; the fit averages the
-    errors of every inlier."""
+    errors of every inlier. Measured (``bench/pipeline.py``, shipped demo models, unknown cameras,
+    fused AR): on two tuning splits (seeds 4242 and 4243, six cells) +0.011 in all, RGB-D +0.005 to
+    +0.006 per cell, RGB only −0.016 to +0.006. A fit weighted by each match's full covariance instead
+    (an RGB-only component's depth along its ray hardly counting) was tried and measured worse: −0.013
+    in all, −0.045 on one RGB-only cell."""
     matches, cands = _inliers(T_ab, ca, cb, ma, mb, gate, symmetries, corners)
     for _ in range(rounds):
         src, dst, w = [], [], []
