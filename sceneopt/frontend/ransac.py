@@ -32,7 +32,8 @@ matched on every pair, as before. Each view's candidates are built once, not onc
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -166,7 +167,8 @@ def _reachable(hs: np.ndarray, da: np.ndarray, db: np.ndarray, n_h: int, min_inl
     return (_one_to_one_bound(hs, da, db, n_h) >= min_inl)[hs]
 
 
-def _greedy_one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list[tuple[int, int, float]]:
+def _one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list[int]:
+    """Positions of the pairs kept by the greedy one-to-one matching, in increasing distance."""
     used_a: set[int] = set()
     used_b: set[int] = set()
     out = []
@@ -176,8 +178,12 @@ def _greedy_one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list
             continue
         used_a.add(a)
         used_b.add(b)
-        out.append((a, b, float(dist[k])))
+        out.append(int(k))
     return out
+
+
+def _greedy_one_to_one(da: np.ndarray, db: np.ndarray, dist: np.ndarray) -> list[tuple[int, int, float]]:
+    return [(int(da[k]), int(db[k]), float(dist[k])) for k in _one_to_one(da, db, dist)]
 
 
 def ransac_pair(
@@ -284,7 +290,10 @@ def _ransac_candidates(
     h, matches = best
     T_ab = H[h]
     if options.refit_rounds:
-        T_ab, matches = _refit(T_ab, ca, cb, ma, mb, gate, symmetries, corners, options.refit_rounds)
+        inliers = functools.partial(
+            _inliers, ca=ca, cb=cb, ma=ma, mb=mb, gate=gate, symmetries=symmetries, corners=corners
+        )
+        T_ab, matches = _refit(T_ab, inliers, ca, cb, symmetries, corners, options.refit_rounds)
     return PairLink(view_a, view_b, T_ab, tuple(matches))
 
 
@@ -309,22 +318,16 @@ def _inliers(
             ca.T[ma[sel]], T_ab @ cb.T[mb[sel]], corners[int(label)], symmetries[int(label)]
         )
     inl = np.flatnonzero(dist <= gate)
-    matches = _greedy_one_to_one(ca.det[ma[inl]], cb.det[mb[inl]], dist[inl])
-    # the greedy pass keeps, per detection pair, its closest candidate pair: find which one it was
-    best: dict[tuple[int, int], int] = {}
-    for k in inl[np.argsort(dist[inl], kind="stable")]:
-        best.setdefault((int(ca.det[ma[k]]), int(cb.det[mb[k]])), int(k))
-    which = [best[(a, b)] for a, b, _ in matches]
-    return matches, [(int(ma[k]), int(mb[k]), int(sym[k])) for k in which]
+    kept = inl[_one_to_one(ca.det[ma[inl]], cb.det[mb[inl]], dist[inl])]
+    matches = [(int(ca.det[ma[k]]), int(cb.det[mb[k]]), float(dist[k])) for k in kept]
+    return matches, [(int(ma[k]), int(mb[k]), int(sym[k])) for k in kept]
 
 
 def _refit(
     T_ab: np.ndarray,
+    inliers: Callable[[np.ndarray], tuple[list[tuple[int, int, float]], list[tuple[int, int, int]]]],
     ca: _Candidates,
     cb: _Candidates,
-    ma: np.ndarray,
-    mb: np.ndarray,
-    gate: np.ndarray,
     symmetries: Mapping[int, np.ndarray],
     corners: Mapping[int, np.ndarray],
     rounds: int,
@@ -341,17 +344,17 @@ def _refit(
     +0.006 per cell, RGB only −0.016 to +0.006. A fit weighted by each match's full covariance instead
     (an RGB-only component's depth along its ray hardly counting) was tried and measured worse: −0.013
     in all, −0.045 on one RGB-only cell."""
-    matches, cands = _inliers(T_ab, ca, cb, ma, mb, gate, symmetries, corners)
+    matches, cands = inliers(T_ab)
     for _ in range(rounds):
         src, dst, w = [], [], []
         for i, j, s in cands:
             X = corners[int(ca.label[i])]
-            S = symmetries[int(ca.label[i])][s]
-            dst.append(X @ (ca.T[i] @ S)[:3, :3].T + (ca.T[i] @ S)[:3, 3])
+            A = ca.T[i] @ symmetries[int(ca.label[i])][s]
+            dst.append(X @ A[:3, :3].T + A[:3, 3])
             src.append(X @ cb.T[j][:3, :3].T + cb.T[j][:3, 3])
             w.append(np.full(len(X), 1.0 / max(ca.sigma[i] ** 2 + cb.sigma[j] ** 2, 1e-12)))
         T_new = _weighted_rigid_fit(np.concatenate(src), np.concatenate(dst), np.concatenate(w))
-        new_matches, new_cands = _inliers(T_new, ca, cb, ma, mb, gate, symmetries, corners)
+        new_matches, new_cands = inliers(T_new)
         if len(new_matches) < len(matches):
             break
         T_ab, matches, cands = T_new, new_matches, new_cands
