@@ -18,12 +18,12 @@ measure), of the single views (each distribution's mode in its own image) and of
 ``results.csv`` rows (``scene_to_pose_estimates``).
 
 ``--cache DIR`` keeps each (estimator file, box source, depth, scene)'s detections' distributions as a
-distribution file, keyed by the sha256 of the estimator (and detector) checkpoint and of the scene's
-``scene_camera.json`` (another held-out split's scene 0 is another scene), so re-running the
-fusion after a change to ``sceneopt`` does not re-run the network, and a new checkpoint is estimated
-afresh. Targets (the fusion floor): fused AR >= single-view AR - 0.005 in every cell, on both measures; no
-5-view scene with unknown cameras over 30 s (the worst is printed); detector recall >= 0.90; a 5-view
-scene (detect + estimate + optimize, known cameras) <= 10 s.
+distribution file, keyed by the sha256 of the estimator (and detector) checkpoint, the detector's flip
+test, and the scene's ``scene_camera.json`` (another held-out split's scene 0 is another scene), so
+re-running the fusion after a change to ``sceneopt`` does not re-run the network, and a new checkpoint
+is estimated afresh. Targets (the fusion floor): fused AR >= single-view AR - 0.005 in every cell, on
+both measures; no 5-view scene with unknown cameras over 30 s (the worst is printed); detector recall >=
+0.90; a 5-view scene (detect + estimate + optimize, known cameras) <= 10 s.
 """
 
 from __future__ import annotations
@@ -203,7 +203,10 @@ def main() -> None:
         raise SystemExit(f"--depth: expected some of {', '.join(DEPTHS)}, got {args.depth!r}")
     det = load_detector(args.detector, models) if "detector" in sources else None
     key = f"est-{_sha(estimator_path(args.estimator))}-n{args.samples or 'default'}"
-    det_key = f"{key}-det-{_sha(detector_path(args.detector))}" if det is not None else key
+    det_key = key
+    if det is not None:
+        # the detector's boxes depend on its flip test as much as on its weights
+        det_key = f"{key}-det-{_sha(detector_path(args.detector))}{'-flip' if det.options.flip_test else ''}"
     print(
         f"{args.dataset} ({args.split}): scenes {scene_ids}; estimator {args.estimator} ({key}), "
         f"depth {','.join(depths)}, {args.method}",

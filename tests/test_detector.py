@@ -154,7 +154,7 @@ class _FixedMaps(torch.nn.Module):
 
 
 def test_detect_returns_boxes_in_the_original_image_pixels():
-    det = Detector(_FixedMaps(), (7, 9), (320, 240), DetectorOptions())
+    det = Detector(_FixedMaps(), (7, 9), (320, 240), DetectorOptions(flip_test=False))
     image = np.zeros((360, 640, 3), np.uint8)  # letterboxed at scale 0.5 into 320x180 (+ 60 rows of padding)
     (d,) = det.detect(image, scene_id=4, im_id=2)
     assert isinstance(d, Detection) and (d.scene_id, d.im_id, d.obj_id) == (4, 2, 9)
@@ -164,6 +164,48 @@ def test_detect_returns_boxes_in_the_original_image_pixels():
     assert d.time > 0
     tf, resized = letterbox((640, 360), (320, 240))
     assert resized == (320, 180) and tf.scale == (0.5, 0.5)
+
+
+def test_flip_test_averages_the_mirrored_maps_cell_for_cell():
+    # The stand-in ignores its input, so the mirrored pass puts the same peak at the mirrored cell: each
+    # of the two peaks is averaged with a background cell. Of 40 cells, cell 10 mirrors onto cell 29;
+    # the offsets are the image's own, 0 there, so its centre is 29 * 8 = 232 px (an off-by-one cell
+    # would put it at 224 or 240).
+    det = Detector(_FixedMaps(), (7, 9), (320, 240), DetectorOptions(score_threshold=0.2))
+    assert det.options.flip_test
+    image = np.zeros((240, 320, 3), np.uint8)  # the canvas itself: no letterbox scale
+    dets = det.detect(image)
+    assert len(dets) == 2
+    half = float((torch.sigmoid(torch.tensor(3.0)) + torch.sigmoid(torch.tensor(-20.0))) / 2)
+    assert [d.score for d in dets] == pytest.approx([half, half])
+    centres = sorted(d.bbox[0] + d.bbox[2] / 2 for d in dets)
+    assert centres == pytest.approx([84.0, 232.0])
+    # the sizes, too, are averaged with the background's zeros: (4, 2) cells become (2, 1), 16 x 8 px
+    assert all(d.bbox[2:] == pytest.approx((16.0, 8.0)) for d in dets)
+
+
+def test_flip_test_keeps_the_detections_of_a_mirror_symmetric_network():
+    class Bright(torch.nn.Module):
+        # Heatmap logits from the image's brightness per 8 px cell: mirroring commutes with it.
+        def __init__(self):
+            super().__init__()
+            self.config = DetectorNetConfig(output_stride=8)
+            self.num_classes = 2
+
+        def forward(self, x):
+            cells = torch.nn.functional.avg_pool2d(x.mean(1, keepdim=True), 8)
+            heat = torch.cat([cells * 0 - 20.0, 40.0 * cells - 20.0], dim=1)
+            size = torch.full((len(x), 2, *cells.shape[2:]), 2.0)
+            return DetectorOutput(heat, size, torch.zeros_like(size))
+
+    image = np.zeros((240, 320, 3), np.uint8)
+    image[40:48, 80:88] = 255  # one bright cell, (x 10, y 5)
+    plain, flipped = (
+        Detector(Bright(), (7, 9), (320, 240), DetectorOptions(flip_test=flip)).detect(image)
+        for flip in (False, True)
+    )
+    assert len(plain) == 1 and [d.bbox for d in flipped] == [d.bbox for d in plain]
+    assert flipped[0].score == pytest.approx(plain[0].score)
 
 
 @pytest.mark.parametrize(
@@ -189,6 +231,8 @@ def test_options_are_checked():
         DetectorOptions(peak_kernel=4)
     with pytest.raises(InputError, match="nms_iou"):
         DetectorOptions(nms_iou=0.0)
+    with pytest.raises(InputError, match="flip_test: expected true or false"):
+        DetectorOptions(flip_test="yes")
 
 
 def test_the_trained_detector_detects_in_an_image_of_the_dataset(tiny_run, tiny_multiview_dataset):
@@ -364,6 +408,10 @@ def test_commands_train_detect_and_refuse(tiny_run, tiny_train_dataset, tiny_mul
     r = runner.invoke(app, args)
     assert r.exit_code == 2 and "exists; pass --overwrite" in r.output
     assert runner.invoke(app, [*args, "--overwrite"]).exit_code == 0
+    # without the flip test the image's own maps alone: other scores
+    assert runner.invoke(app, [*args, "--overwrite", "--no-flip-test"]).exit_code == 0
+    plain = read_detections_json(out)
+    assert sorted(d.score for d in plain) != sorted(d.score for d in dets)
     # a checkpoint for other objects than the dataset's models
     other = tmp_path / "other.pt"
     cfg = load_detector_config(TINY)

@@ -88,6 +88,12 @@ def detect_command(
         None, "--score-threshold", help="Drop detections below this score (default: DetectorOptions')."
     ),
     max_detections: int | None = typer.Option(None, "--max-detections", help="Per image."),
+    flip_test: bool = typer.Option(
+        True,
+        "--flip-test/--no-flip-test",
+        help="Average with the mirrored image's maps (twice the time).",
+        metavar="",
+    ),
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if available)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file.", metavar=""),
     checkpoint: str | None = typer.Option(
@@ -125,7 +131,7 @@ def detect_command(
             if v is not None
         }
         try:
-            options = dataclasses.replace(DetectorOptions(), **changes)
+            options = dataclasses.replace(DetectorOptions(), flip_test=flip_test, **changes)
         except InputError as e:
             raise InputError(e.detail, field=f"--{e.field.replace('_', '-')}") from None
         ds = BopDataset(dataset)

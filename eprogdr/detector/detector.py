@@ -39,7 +39,13 @@ class DetectorOptions:
     score_threshold: detections below it are dropped. max_detections: per image (the best scores).
     top_k_per_object: at most this many detections of one object per image (instances of the same
     object in one image need it above 1). peak_kernel: the max-pool window of CenterNet's peak NMS
-    (odd, cells). nms_iou: also a per-object box NMS at this IoU (None: peaks only).
+    (odd, cells). nms_iou: also a per-object box NMS at this IoU (None: peaks only). flip_test:
+    CenterNet's flip testing (Zhou et al., 2019): the network also sees the mirrored image, and its
+    heatmap probabilities and box sizes, mirrored back, are averaged with the image's own (the centre
+    offsets are the image's); twice the network's time. The detector trains on mirrored images
+    (``data.flip_prob``), so the mirrored pass is no image unlike those it learnt from. On two tuning
+    splits (seeds 4242, 4243) at the threshold 0.3 it keeps or raises both recall and precision
+    (``docs/model_card_detector.md``).
     """
 
     score_threshold: float = 0.3
@@ -47,6 +53,7 @@ class DetectorOptions:
     top_k_per_object: int = 10
     peak_kernel: int = 3
     nms_iou: float | None = 0.6
+    flip_test: bool = True
 
     def __post_init__(self) -> None:
         v = self.score_threshold
@@ -61,6 +68,8 @@ class DetectorOptions:
         v = self.nms_iou
         if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 < v <= 1.0):
             raise InputError(f"expected None or a number in (0, 1], got {v!r}", field="nms_iou")
+        if not isinstance(self.flip_test, bool):
+            raise InputError(f"expected true or false, got {self.flip_test!r}", field="flip_test")
 
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
@@ -151,6 +160,25 @@ class Detector:
         canvas[:rh, :rw] = small
         return tf, torch.from_numpy(canvas).permute(2, 0, 1)
 
+    def _maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Heatmap probabilities (B, C, Ho, Wo), sizes and offsets (B, 2, Ho, Wo) of images x (B, 3, H, W).
+
+        With ``flip_test`` the mirrored canvas goes through the network in the same batch; mirroring
+        the output maps back is exact cell for cell, as the canvas's width is a multiple of the stride.
+        """
+        n = len(x)
+        if self.options.flip_test:
+            x = torch.cat([x, torch.flip(x, dims=[3])])
+        out = self.model(x)
+        # a negative size is no box (decode clamps it at 0): clamped first, so that it does not cancel the
+        # other pass's size in the average
+        heat, size = torch.sigmoid(out.heatmap.float()), out.size.float().clamp_min(0.0)
+        offset = out.offset.float()[:n]
+        if self.options.flip_test:
+            heat = (heat[:n] + torch.flip(heat[n:], dims=[3])) / 2
+            size = (size[:n] + torch.flip(size[n:], dims=[3])) / 2
+        return heat, size, offset
+
     @torch.no_grad()
     def detect_many(
         self, images: Sequence[np.ndarray], ids: Sequence[tuple[int, int]] | None = None
@@ -168,12 +196,12 @@ class Detector:
             return []
         prepared = [self._prepare(im) for im in images]
         x = torch.stack([p[1] for p in prepared]).to(self.device).float() / 255.0
-        out = self.model(x)
         o = self.options
+        heat, size, offset = self._maps(x)
         raw = decode(
-            torch.sigmoid(out.heatmap.float()),
-            out.size.float(),
-            out.offset.float(),
+            heat,
+            size,
+            offset,
             self.model.config.output_stride,
             score_threshold=o.score_threshold,
             max_detections=o.max_detections,
