@@ -121,8 +121,10 @@ def _summary(rows: list[dict]) -> dict:
         "w_far": float(np.mean([r["w_far"] for r in rows])) if rows else float("nan"),
         "heavy_dist_median": float(np.median([r["heavy_dist"] for r in rows])) if rows else float("nan"),
         "median_agrees": float(np.mean([r["median_agrees"] for r in rows])) if rows else float("nan"),
-        **{f"{k}_median": float(np.median([r[k] for r in rows])) if rows else float("nan")
-           for k in ("rot_error", "rot_core", "rot_samples")},
+        **{
+            f"{k}_median": float(np.median([r[k] for r in rows])) if rows else float("nan")
+            for k in ("rot_error", "rot_core", "rot_samples")
+        },
         "ellipsoid_90_right": _inside_90(rows, "right"),
         # the same over the modes right by MSSD < 0.1 d under the declared symmetries (the ECE's "right")
         "ellipsoid_90_correct": _inside_90(rows, "correct"),
@@ -142,8 +144,9 @@ def run(args) -> dict:
     p2d = []
     opts = EstimatorOptions(num_samples=args.num_samples)
     est1 = Estimator.from_checkpoint(args.phase1, device="cpu", options=opts, models=models)
-    opts2 = EstimatorOptions(num_samples=args.num_samples, temperature=args.temperature,
-                             depth_sigma_scale=args.depth_sigma_scale)
+    opts2 = EstimatorOptions(
+        num_samples=args.num_samples, temperature=args.temperature, depth_sigma_scale=args.depth_sigma_scale
+    )
     est2 = Estimator.from_checkpoint(args.phase2, device="cpu", options=opts2, models=models)
     for est in (est1, est2):
         est.check_models(models, ds.models_dir)
@@ -186,12 +189,23 @@ def run(args) -> dict:
                 row["right"] = float(err_fn(dist.mode, Tg, eval_pts[o])) < 0.1 * models[o].diameter
                 depth_rows[name].append(row)
         if keep:
-            T_true = np.stack([r["T_true"] for r in depth_rows["rgb"][-len(keep):]])  # this image's, in order
+            T_true = np.stack(
+                [r["T_true"] for r in depth_rows["rgb"][-len(keep) :]]
+            )  # this image's, in order
             out2, batch, _ = est2.forward(img, rec.camera.K, [dets[i] for i in keep])  # RGB's temperature
-            hdr.extend(hdr_levels([dists[i] for i in keep], T_true, out2.x3d, out2.x2d, out2.w2d,
-                                  batch["K"], n_train_points=est2.n_train_points,
-                                  options=DistributionOptions(solver=est2.solver),
-                                  depth_range=est2.depth_range([dets[i] for i in keep], batch["K"])).tolist())
+            hdr.extend(
+                hdr_levels(
+                    [dists[i] for i in keep],
+                    T_true,
+                    out2.x3d,
+                    out2.x2d,
+                    out2.w2d,
+                    batch["K"],
+                    n_train_points=est2.n_train_points,
+                    options=DistributionOptions(solver=est2.solver),
+                    depth_range=est2.depth_range([dets[i] for i in keep], batch["K"]),
+                ).tolist()
+            )
     s1 = evaluate(ds, args.split, p1, progress=False)
     s2 = evaluate(ds, args.split, p2, progress=False)
     s2d = evaluate(ds, args.split, p2d, progress=False) if p2d else None
@@ -204,33 +218,60 @@ def run(args) -> dict:
         return float(np.mean(mask)) if len(mask) else float("nan")
 
     calib = {
-        "n": int(len(ell)), "n_mode_right": int(right.sum()),
-        "ellipsoid_50_right": frac(ell[right] <= q50), "ellipsoid_90_right": frac(ell[right] <= q90),
-        "hdr_50_right": frac(hdr[right] <= 0.5), "hdr_90_right": frac(hdr[right] <= 0.9),
-        "ellipsoid_50_all": frac(ell <= q50), "ellipsoid_90_all": frac(ell <= q90),
-        "hdr_50_all": frac(hdr <= 0.5), "hdr_90_all": frac(hdr <= 0.9),
+        "n": int(len(ell)),
+        "n_mode_right": int(right.sum()),
+        "ellipsoid_50_right": frac(ell[right] <= q50),
+        "ellipsoid_90_right": frac(ell[right] <= q90),
+        "hdr_50_right": frac(hdr[right] <= 0.5),
+        "hdr_90_right": frac(hdr[right] <= 0.9),
+        "ellipsoid_50_all": frac(ell <= q50),
+        "ellipsoid_90_all": frac(ell <= q90),
+        "hdr_50_all": frac(hdr <= 0.5),
+        "hdr_90_all": frac(hdr <= 0.9),
     }
     speed = {
-        "train_images_per_s_phase1": float(load_checkpoint(resolve_checkpoint(args.phase1)).get(
-            "train_images_per_s", float("nan"))),
-        "train_images_per_s_phase2": float(load_checkpoint(resolve_checkpoint(args.phase2)).get(
-            "train_images_per_s", float("nan"))),
-        "ms_per_roi": 1000.0 * seconds / max(n_rois, 1), "rois": n_rois, "threads": args.threads,
+        "train_images_per_s_phase1": float(
+            load_checkpoint(resolve_checkpoint(args.phase1)).get("train_images_per_s", float("nan"))
+        ),
+        "train_images_per_s_phase2": float(
+            load_checkpoint(resolve_checkpoint(args.phase2)).get("train_images_per_s", float("nan"))
+        ),
+        "ms_per_roi": 1000.0 * seconds / max(n_rois, 1),
+        "rois": n_rois,
+        "threads": args.threads,
     }
-    return {"phase1": s1, "phase2": s2, "phase2_rgbd": s2d, "calibration": calib, "speed": speed,
-            "depth": {k: _summary(v) for k, v in depth_rows.items()},
-            "temperature": {"rgb": est2.temperature(False), "rgbd": est2.temperature(True),
-                            "depth_sigma_scale": est2.depth_sigma_scale()}}
+    return {
+        "phase1": s1,
+        "phase2": s2,
+        "phase2_rgbd": s2d,
+        "calibration": calib,
+        "speed": speed,
+        "depth": {k: _summary(v) for k, v in depth_rows.items()},
+        "temperature": {
+            "rgb": est2.temperature(False),
+            "rgbd": est2.temperature(True),
+            "depth_sigma_scale": est2.depth_sigma_scale(),
+        },
+    }
 
 
 def _row(r) -> dict:
-    return {"obj_id": r.obj_id, "n": r.n_targets, "ar": r.ar, "ar_vsd": r.ar_vsd, "ar_mssd": r.ar_mssd,
-            "ar_mspd": r.ar_mspd, "add_s_0.1d": r.add_s_01d}
+    return {
+        "obj_id": r.obj_id,
+        "n": r.n_targets,
+        "ar": r.ar,
+        "ar_vsd": r.ar_vsd,
+        "ar_mssd": r.ar_mssd,
+        "ar_mspd": r.ar_mspd,
+        "add_s_0.1d": r.add_s_01d,
+    }
 
 
 def report(res: dict, console: Console) -> dict:
-    t = Table(title="EPRO-GDR on held-out scenes, ground-truth boxes",
-              caption="phase 1: Patch-PnP pose; phase 2: EPro-PnP mode; AR_MM = (AR_MSSD + AR_MSPD) / 2")
+    t = Table(
+        title="EPRO-GDR on held-out scenes, ground-truth boxes",
+        caption="phase 1: Patch-PnP pose; phase 2: EPro-PnP mode; AR_MM = (AR_MSSD + AR_MSPD) / 2",
+    )
     for c in ("obj", "phase", "n", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_MM", "ADD(-S)"):
         t.add_column(c, justify="right")
     s1, s2, s2d = res["phase1"], res["phase2"], res["phase2_rgbd"]
@@ -239,62 +280,122 @@ def report(res: dict, console: Console) -> dict:
         rows = [(*r, d) for r, d in zip(rows, [*s2d.per_object, s2d.overall], strict=True)]
     for row in rows:
         for name, r in zip(("1", "2", "2 RGB-D"), row, strict=False):
-            t.add_row("all" if r.obj_id is None else str(r.obj_id), name, str(r.n_targets), f"{r.ar:.3f}",
-                      f"{r.ar_vsd:.3f}", f"{r.ar_mssd:.3f}", f"{r.ar_mspd:.3f}",
-                      f"{(r.ar_mssd + r.ar_mspd) / 2:.3f}", f"{r.add_s_01d:.3f}")
+            t.add_row(
+                "all" if r.obj_id is None else str(r.obj_id),
+                name,
+                str(r.n_targets),
+                f"{r.ar:.3f}",
+                f"{r.ar_vsd:.3f}",
+                f"{r.ar_mssd:.3f}",
+                f"{r.ar_mspd:.3f}",
+                f"{(r.ar_mssd + r.ar_mspd) / 2:.3f}",
+                f"{r.add_s_01d:.3f}",
+            )
     console.print(t)
     c, sp = res["calibration"], res["speed"]
     t2 = Table(title="phase-2 calibration (fraction of ground truths inside)")
     for col in ("set", "n", "50% ellipsoid", "90% ellipsoid", "50% HDR", "90% HDR"):
         t2.add_column(col, justify="right")
-    t2.add_row("mode right", str(c["n_mode_right"]), f"{c['ellipsoid_50_right']:.3f}",
-               f"{c['ellipsoid_90_right']:.3f}", f"{c['hdr_50_right']:.3f}", f"{c['hdr_90_right']:.3f}")
-    t2.add_row("all", str(c["n"]), f"{c['ellipsoid_50_all']:.3f}", f"{c['ellipsoid_90_all']:.3f}",
-               f"{c['hdr_50_all']:.3f}", f"{c['hdr_90_all']:.3f}")
+    t2.add_row(
+        "mode right",
+        str(c["n_mode_right"]),
+        f"{c['ellipsoid_50_right']:.3f}",
+        f"{c['ellipsoid_90_right']:.3f}",
+        f"{c['hdr_50_right']:.3f}",
+        f"{c['hdr_90_right']:.3f}",
+    )
+    t2.add_row(
+        "all",
+        str(c["n"]),
+        f"{c['ellipsoid_50_all']:.3f}",
+        f"{c['ellipsoid_90_all']:.3f}",
+        f"{c['hdr_50_all']:.3f}",
+        f"{c['hdr_90_all']:.3f}",
+    )
     console.print(t2)
     dep = res["depth"]
     t4 = Table(title="phase-2 distributions: the mode's own confidence, and their weight along the ray")
-    t4.caption = ("conf: weight within MSSD < 0.1d of the mode; acc: mode within it of the truth; w z<=0, "
-                  "w z>3m: mean weight behind the camera, beyond 3 m; heavy: median m from the heaviest "
-                  "sample to the mode; median ok: weighted median depth within the depth spread of the mode")
+    t4.caption = (
+        "conf: weight within MSSD < 0.1d of the mode; acc: mode within it of the truth; w z<=0, "
+        "w z>3m: mean weight behind the camera, beyond 3 m; heavy: median m from the heaviest "
+        "sample to the mode; median ok: weighted median depth within the depth spread of the mode"
+    )
     for col in ("input", "n", "ECE", "conf", "acc", "w z<=0", "w z>3m", "heavy", "median ok"):
         t4.add_column(col, justify="right")
     for name, d in (("RGB", dep["rgb"]), ("RGB-D", dep["rgbd"])):
         if d["n"]:
-            t4.add_row(name, str(d["n"]), f"{d['ece']:.3f}", f"{d['mean_confidence']:.3f}",
-                       f"{d['accuracy']:.3f}", f"{d['w_behind']:.4f}", f"{d['w_far']:.4f}",
-                       f"{d['heavy_dist_median']:.3f}", f"{d['median_agrees']:.3f}")
+            t4.add_row(
+                name,
+                str(d["n"]),
+                f"{d['ece']:.3f}",
+                f"{d['mean_confidence']:.3f}",
+                f"{d['accuracy']:.3f}",
+                f"{d['w_behind']:.4f}",
+                f"{d['w_far']:.4f}",
+                f"{d['heavy_dist_median']:.3f}",
+                f"{d['median_agrees']:.3f}",
+            )
     console.print(t4)
-    t5 = Table(title="phase-2 rotations: the Laplace core against the samples "
-               f"(temperature RGB {res['temperature']['rgb']:g}, RGB-D {res['temperature']['rgbd']:g}, "
-               f"depth sigma x {res['temperature']['depth_sigma_scale']:g})")
-    t5.caption = ("medians over detections, degrees, up to symmetry: the mode's error; the median error the "
-                  "Laplace covariance predicts (1.538 σ per axis); the samples' weighted median angle from "
-                  "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d; MSSD < 0.1d, the ECE's "
-                  "right) inside it")
+    t5 = Table(
+        title="phase-2 rotations: the Laplace core against the samples "
+        f"(temperature RGB {res['temperature']['rgb']:g}, RGB-D {res['temperature']['rgbd']:g}, "
+        f"depth sigma x {res['temperature']['depth_sigma_scale']:g})"
+    )
+    t5.caption = (
+        "medians over detections, degrees, up to symmetry: the mode's error; the median error the "
+        "Laplace covariance predicts (1.538 σ per axis); the samples' weighted median angle from "
+        "the mode. 90% ellipsoid: share of right modes (ADD(-S) < 0.1d; MSSD < 0.1d, the ECE's "
+        "right) inside it"
+    )
     for col in ("input", "mode error", "core predicts", "samples", "90% ellipsoid", "90% ell. (MSSD right)"):
         t5.add_column(col, justify="right")
     for name, d in (("RGB", dep["rgb"]), ("RGB-D", dep["rgbd"])):
         if d["n"]:
-            t5.add_row(name, f"{d['rot_error_median']:.1f}", f"{d['rot_core_median']:.1f}",
-                       f"{d['rot_samples_median']:.1f}", f"{d['ellipsoid_90_right']:.3f}",
-                       f"{d['ellipsoid_90_correct']:.3f}")
+            t5.add_row(
+                name,
+                f"{d['rot_error_median']:.1f}",
+                f"{d['rot_core_median']:.1f}",
+                f"{d['rot_samples_median']:.1f}",
+                f"{d['ellipsoid_90_right']:.3f}",
+                f"{d['ellipsoid_90_correct']:.3f}",
+            )
     console.print(t5)
     o1, o2 = s1.overall, s2.overall
     mm = (o2.ar_mssd + o2.ar_mspd) / 2
     checks = [
-        (f"phase-2 AR >= phase-1 AR + {TARGET_PHASE2_GAIN}", o2.ar >= o1.ar + TARGET_PHASE2_GAIN,
-         f"{o2.ar:.3f} vs {o1.ar:.3f}"),
+        (
+            f"phase-2 AR >= phase-1 AR + {TARGET_PHASE2_GAIN}",
+            o2.ar >= o1.ar + TARGET_PHASE2_GAIN,
+            f"{o2.ar:.3f} vs {o1.ar:.3f}",
+        ),
         (f"AR(MSSD, MSPD) >= {TARGET_AR_MSSD_MSPD}", mm >= TARGET_AR_MSSD_MSPD, f"{mm:.3f}"),
         (f"ADD(-S) 0.1d >= {TARGET_ADD_S}", o2.add_s_01d >= TARGET_ADD_S, f"{o2.add_s_01d:.3f}"),
-        (f"90% ellipsoid (mode right) in {TARGET_ELLIPSOID_90}",
-         TARGET_ELLIPSOID_90[0] <= c["ellipsoid_90_right"] <= TARGET_ELLIPSOID_90[1],
-         f"{c['ellipsoid_90_right']:.3f}"),
-        *[(f"ECE of the mode's confidence ({name}) <= {TARGET_ECE}", dep[key]["ece"] <= TARGET_ECE,
-           f"{dep[key]['ece']:.3f} (conf {dep[key]['mean_confidence']:.3f}, acc {dep[key]['accuracy']:.3f})")
-          for key, name in (("rgb", "RGB"), ("rgbd", "RGB-D")) if dep[key]["n"]],
-        (f"inference <= {TARGET_MS_PER_ROI} ms/RoI ({sp['threads']} threads)",
-         sp["ms_per_roi"] <= TARGET_MS_PER_ROI, f"{sp['ms_per_roi']:.1f} ms over {sp['rois']} RoIs"),
+        # right as the confidence's right (MSSD < 0.1 d); the ADD(-S)-right share is printed beside
+        *[
+            (
+                f"90% ellipsoid ({name}, MSSD-right modes) in {TARGET_ELLIPSOID_90}",
+                TARGET_ELLIPSOID_90[0] <= dep[key]["ellipsoid_90_correct"] <= TARGET_ELLIPSOID_90[1],
+                f"{dep[key]['ellipsoid_90_correct']:.3f} "
+                f"(ADD(-S)-right {dep[key]['ellipsoid_90_right']:.3f})",
+            )
+            for key, name in (("rgb", "RGB"), ("rgbd", "RGB-D"))
+            if dep[key]["n"]
+        ],
+        *[
+            (
+                f"ECE of the mode's confidence ({name}) <= {TARGET_ECE}",
+                dep[key]["ece"] <= TARGET_ECE,
+                f"{dep[key]['ece']:.3f} "
+                f"(conf {dep[key]['mean_confidence']:.3f}, acc {dep[key]['accuracy']:.3f})",
+            )
+            for key, name in (("rgb", "RGB"), ("rgbd", "RGB-D"))
+            if dep[key]["n"]
+        ],
+        (
+            f"inference <= {TARGET_MS_PER_ROI} ms/RoI ({sp['threads']} threads)",
+            sp["ms_per_roi"] <= TARGET_MS_PER_ROI,
+            f"{sp['ms_per_roi']:.1f} ms over {sp['rois']} RoIs",
+        ),
     ]
     t3 = Table(title="speed and targets")
     t3.add_column("check")
@@ -305,11 +406,16 @@ def report(res: dict, console: Console) -> dict:
     for name, ok, val in checks:
         t3.add_row(name, val, "PASS" if ok else "FAIL")
     console.print(t3)
-    return {"phase1": [_row(r) for r in (*s1.per_object, s1.overall)],
-            "phase2": [_row(r) for r in (*s2.per_object, s2.overall)],
-            "phase2_rgbd": None if s2d is None else [_row(r) for r in (*s2d.per_object, s2d.overall)],
-            "calibration": c, "depth": dep, "speed": sp, "temperature": res["temperature"],
-            "checks": {n: bool(ok) for n, ok, _ in checks}}
+    return {
+        "phase1": [_row(r) for r in (*s1.per_object, s1.overall)],
+        "phase2": [_row(r) for r in (*s2.per_object, s2.overall)],
+        "phase2_rgbd": None if s2d is None else [_row(r) for r in (*s2d.per_object, s2d.overall)],
+        "calibration": c,
+        "depth": dep,
+        "speed": sp,
+        "temperature": res["temperature"],
+        "checks": {n: bool(ok) for n, ok, _ in checks},
+    }
 
 
 def main() -> None:
@@ -320,12 +426,20 @@ def main() -> None:
     p.add_argument("--phase2", required=True, help="phase-2 checkpoint, or 'demo'")
     p.add_argument("--num-samples", type=int, default=512)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--temperature", type=float, default=None,
-                   help="phase 2's EstimatorOptions.temperature (default: the checkpoint's, from "
-                        "`eprogdr calibrate`; 1: the distribution the KL loss trained)")
-    p.add_argument("--depth-sigma-scale", type=float, default=None,
-                   help="phase 2's EstimatorOptions.depth_sigma_scale, the factor on the depth measurement's "
-                        "sigma (default: the checkpoint's)")
+    p.add_argument(
+        "--temperature",
+        type=float,
+        default=None,
+        help="phase 2's EstimatorOptions.temperature (default: the checkpoint's, from "
+        "`eprogdr calibrate`; 1: the distribution the KL loss trained)",
+    )
+    p.add_argument(
+        "--depth-sigma-scale",
+        type=float,
+        default=None,
+        help="phase 2's EstimatorOptions.depth_sigma_scale, the factor on the depth measurement's "
+        "sigma (default: the checkpoint's)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = p.parse_args()
     console = Console()

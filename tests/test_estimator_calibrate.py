@@ -16,6 +16,7 @@ from eprogdr.cli import app
 from eprogdr.errors import InputError
 from eprogdr.estimator import Estimator, EstimatorOptions
 from eprogdr.estimator.calibrate import (
+    ELLIPSOID_CEILING,
     ELLIPSOID_FLOOR,
     TemperatureFit,
     TemperatureScore,
@@ -52,7 +53,11 @@ def test_sharper_distributions_put_more_weight_on_their_mode(dataset):
     # the same over the MSSD-right modes, a subset of the ADD(-S)-right ones here
     inside_mssd = [s.ellipsoid_90_mssd for s in fit.scores]
     assert inside_mssd[0] <= inside_mssd[1] <= inside_mssd[2]
-    assert fit.best.honest and fit.best == min((s for s in fit.scores if s.honest), key=lambda s: s.log_loss)
+    honest = [s for s in fit.scores if s.honest]
+    if honest:
+        assert fit.best == min(honest, key=lambda s: s.log_loss)
+    else:  # every ellipsoid outside the range: the nearest one
+        assert fit.best.outside == min(s.outside for s in fit.scores) > 0
     assert {s.depth_sigma_scale for s in fit.scores} == {1.0}  # RGB only: no depth term to scale
 
 
@@ -75,11 +80,13 @@ def test_with_depth_every_temperature_meets_every_depth_sigma_scale(dataset):
     assert est.options.depth_sigma_scale is None
 
 
-def _fit(losses, inside=(0.8, 0.85, 0.9), scales=(1.0, 1.0, 1.0)):
+def _fit(losses, inside=(0.8, 0.85, 0.9), scales=(1.0, 1.0, 1.0), inside_add_s=(0.1, 0.1, 0.1)):
+    # inside: the 90 % ellipsoid's share over the MSSD-right modes (the floor's); inside_add_s: over the
+    # ADD(-S)-right ones, printed only, far below the floor here so that a fit that read it would differ
     temperatures = (0.2, 0.5, 1.0)
-    scores = zip(temperatures, losses, inside, scales, strict=True)
+    scores = zip(temperatures, losses, inside, scales, inside_add_s, strict=True)
     return TemperatureFit(
-        False, tuple(TemperatureScore(t, 10, v, 0.1, 0.5, 0.5, e, s) for t, v, e, s in scores)
+        False, tuple(TemperatureScore(t, 10, v, 0.1, 0.5, 0.5, a, s, e) for t, v, e, s, a in scores)
     )
 
 
@@ -92,12 +99,17 @@ def test_the_best_temperature_is_the_least_log_loss_and_an_end_is_flagged():
 
 
 def test_the_fit_keeps_the_covariance_an_honest_error_model():
-    # the sharpest temperature scores the least log-loss but its 90 % ellipsoid holds 0.6 of the right
-    # modes' truths: below ELLIPSOID_FLOOR, it is passed over
-    assert ELLIPSOID_FLOOR == 0.75
+    # the sharpest temperature scores the least log-loss but its 90 % ellipsoid holds 0.6 of the
+    # MSSD-right modes' truths: below ELLIPSOID_FLOOR, it is passed over
+    assert (ELLIPSOID_FLOOR, ELLIPSOID_CEILING) == (0.75, 0.98)
     assert _fit((0.3, 0.4, 0.6), inside=(0.6, 0.8, 0.9)).best.temperature == 0.5
-    # none honest: the broadest error model
+    # too broad is not honest either: an ellipsoid that holds every right mode's truth is passed over
+    assert _fit((0.6, 0.3, 0.4), inside=(0.9, 1.0, 1.0)).best.temperature == 0.2
+    assert _fit((0.6, 0.3, 0.4), inside=(0.9, 0.98, 1.0)).best.temperature == 0.5  # the bound is inside
+    # none honest: the one nearest the range, from below or from above
     assert _fit((0.3, 0.4, 0.6), inside=(0.4, 0.5, 0.7)).best.temperature == 1.0
+    assert _fit((0.3, 0.4, 0.6), inside=(0.74, 1.0, 1.0)).best.temperature == 0.2
+    assert _fit((0.3, 0.4, 0.6), inside=(0.5, 0.99, 1.0)).best.temperature == 0.5
     # no right mode at all (NaN): nothing to hold, the log-loss decides
     nan = float("nan")
     assert _fit((0.3, 0.4, 0.6), inside=(nan, nan, nan)).best.temperature == 0.2

@@ -7,13 +7,20 @@ mode is right is scored against whether it is (``eprogdr.metrics.calibration``).
 the pair) of least log-loss — a proper scoring rule, so the fit rewards confidences that equal the
 frequencies, not merely sharp or broad ones — is the checkpoint's for that input
 (``eprogdr.estimator.temperature.Calibration``), among the temperatures whose Laplace covariance stays an
-honest error model: at least ``ELLIPSOID_FLOOR`` of the ground truths of the modes right by ADD(-S) < 0.1
-d inside the 90 % ellipsoid. The floor is there for the multi-view layer, whose per-view agreement test
-measures each view against its own covariance at χ²₆ (``sceneopt.frontend.agreement``): a temperature
-that sharpens the confidence past it makes right views disagree and drops them from the fusion
-(``docs/model_card_estimator.md``). Where no temperature of the grid reaches the floor, the one whose
-ellipsoid holds the most is taken. The expected calibration error is printed beside them; a best value at
-one of the grid's ends is reported, since the optimum may lie beyond it.
+honest error model: between ``ELLIPSOID_FLOOR`` and ``ELLIPSOID_CEILING`` of the ground truths of the
+right modes — right by the confidence's own measure, MSSD < 0.1 d — inside the 90 % ellipsoid (fewer:
+too sharp, the covariance misses right modes; more: too broad, it would hold them at a far higher
+level). Where no temperature of the grid is inside that range, the one nearest it is taken. The
+expected calibration error, and the ellipsoid's share over the modes right by ADD(-S) < 0.1 d, are
+printed beside them; a best value at one of the grid's ends is reported, since the optimum may lie
+beyond it.
+
+The floor once counted the ADD(-S)-right modes, for the multi-view layer's sake: its per-view agreement
+test measures each view against its own covariance, and on one tuning split the sharper RGB-D
+distributions that the MSSD floor allows fused worse. Measured again on two tuning splits with the
+flip-tested detector's boxes, they fuse as well as the broader ones (``docs/model_card_estimator.md``),
+so the distribution is fitted for what it says on its own: its confidence, and the right modes by that
+confidence's measure.
 
 Why RGB-D may take two numbers: the temperature weighs the image term, the depth σ scale the depth
 term, and they act on different errors — the depth fixes the translation along the ray, the image the
@@ -65,6 +72,8 @@ DEFAULT_DEPTH_SIGMA_SCALES = (1.0,)
 ELLIPSOID_FLOOR = 0.75
 """The least share of right modes whose ground truth lies inside the 90 % ellipsoid (the lower bound of the
 project's calibration target, 0.75-0.98)."""
+ELLIPSOID_CEILING = 0.98
+"""The largest such share (the target's upper bound)."""
 CALIBRATION_KEY = "calibration"
 """The checkpoint's field that holds the temperatures (``eprogdr.checkpoints.contents``)."""
 
@@ -82,18 +91,28 @@ class TemperatureScore:
     accuracy: float
     ellipsoid_90: float
     """The share of modes right by ADD(-S) < 0.1 d whose ground truth is inside the 90 % ellipsoid (NaN:
-    no such mode)."""
+    no such mode). Printed beside the floor, not used by it: ADD(-S) also counts modes that are close on
+    average but wrong under the object's declared symmetries."""
     depth_sigma_scale: float = 1.0
     """The factor on the depth measurement's σ (``Calibration.depth_sigma_scale``; 1 without depth)."""
     ellipsoid_90_mssd: float = float("nan")
-    """The same share over the modes right by MSSD < 0.1 d, the confidence's "right" (NaN: none). Printed
-    beside the floor, not used by it: ADD(-S) also counts modes that are close on average but wrong under
-    the object's declared symmetries, which the fusion still gains from."""
+    """The same share over the modes right by MSSD < 0.1 d, the confidence's "right" (NaN: none): the
+    floor's."""
+
+    @property
+    def outside(self) -> float:
+        """How far the 90 % ellipsoid's share of the MSSD-right modes' truths lies outside
+        [``ELLIPSOID_FLOOR``, ``ELLIPSOID_CEILING``] (0 inside it, or when no mode is right)."""
+        share = self.ellipsoid_90_mssd
+        if np.isnan(share):
+            return 0.0
+        return max(ELLIPSOID_FLOOR - share, share - ELLIPSOID_CEILING, 0.0)
 
     @property
     def honest(self) -> bool:
-        """The covariance holds at least ``ELLIPSOID_FLOOR`` of the right modes' truths (or none is right)."""
-        return not self.ellipsoid_90 < ELLIPSOID_FLOOR
+        """The covariance holds between ``ELLIPSOID_FLOOR`` and ``ELLIPSOID_CEILING`` of the MSSD-right
+        modes' truths (or none is right)."""
+        return self.outside == 0.0
 
 
 @dataclass(frozen=True)
@@ -107,10 +126,10 @@ class TemperatureFit:
     @property
     def best(self) -> TemperatureScore:
         """The temperature of least log-loss among the honest ones (``TemperatureScore.honest``); none
-        honest: the one whose ellipsoid holds the most."""
+        honest: the one whose ellipsoid's share lies nearest the range (then the least log-loss)."""
         honest = [s for s in self.scores if s.honest]
         if not honest:
-            return max(self.scores, key=lambda s: s.ellipsoid_90)
+            return min(self.scores, key=lambda s: (s.outside, s.log_loss))
         return min(honest, key=lambda s: s.log_loss)
 
     @property

@@ -193,6 +193,7 @@ def calibrate_command(
     from eprogdr.estimator.calibrate import (
         DEFAULT_DEPTH_SIGMA_SCALES,
         DEFAULT_TEMPERATURES,
+        ELLIPSOID_CEILING,
         ELLIPSOID_FLOOR,
         check_depth_sigma_scales,
         check_scenes,
@@ -252,7 +253,7 @@ def calibrate_command(
         table = Table(title=f"{name}: temperature fit on scenes {list(scene_ids)} of {split!r}")
         scaled = fit.with_depth and len(scales) > 1  # a one-value scale grid is not a column
         cols = ("T", "depth sigma x") if scaled else ("T",)
-        for col in (*cols, "log-loss", "ECE", "mean confidence", "accuracy", "90% ellipsoid", "MSSD-right"):
+        for col in (*cols, "log-loss", "ECE", "mean confidence", "accuracy", "ADD(-S)-right", "MSSD-right"):
             table.add_column(col, justify="right")
         for s in fit.scores:
             best = " *" if s == fit.best else ""
@@ -263,13 +264,15 @@ def calibrate_command(
                 f"{s.ece:.3f}",
                 f"{s.mean_confidence:.3f}",
                 f"{s.accuracy:.3f}",
-                f"{s.ellipsoid_90:.3f}" + ("" if s.honest else " <"),
-                f"{s.ellipsoid_90_mssd:.3f}",
+                f"{s.ellipsoid_90:.3f}",
+                f"{s.ellipsoid_90_mssd:.3f}"
+                + ("" if s.honest else " <" if s.ellipsoid_90_mssd < ELLIPSOID_FLOOR else " >"),
             )
         table.caption = (
-            "* the fit: least log-loss among the grid points whose 90% ellipsoid holds >= "
-            f"{ELLIPSOID_FLOOR:g} of the modes right by ADD(-S) < 0.1 d (< below it); MSSD-right: the "
-            "same share over the modes right by MSSD < 0.1 d (printed, not used)"
+            "* the fit: least log-loss among the grid points whose 90% ellipsoid holds "
+            f"{ELLIPSOID_FLOOR:g}-{ELLIPSOID_CEILING:g} of the modes right by MSSD < 0.1 d (MSSD-right; < "
+            "below, > above the range); "
+            "ADD(-S)-right: the same share over the modes right by ADD(-S) < 0.1 d (printed, not used)"
         )
         console.print(table)
     for fit in fits.values():
