@@ -134,13 +134,17 @@ def test_decoding_recovers_boxes_from_hand_made_maps_exactly():
     assert r.classes.tolist() == [0]
 
 
-class _FixedMaps(torch.nn.Module):
-    """A stand-in network: one peak of class 1 at cell (x 10, y 5) with offset (0.5, 0.25), size (4, 2)."""
+class _StandIn(torch.nn.Module):
+    """A stand-in network of 2 classes at output stride 8; subclasses make its maps."""
 
     def __init__(self):
         super().__init__()
         self.config = DetectorNetConfig(output_stride=8)
         self.num_classes = 2
+
+
+class _FixedMaps(_StandIn):
+    """One peak of class 1 at cell (x 10, y 5) with offset (0.5, 0.25), size (4, 2), whatever the input."""
 
     def forward(self, x):
         b, _, h, w = x.shape
@@ -185,13 +189,8 @@ def test_flip_test_averages_the_mirrored_maps_cell_for_cell():
 
 
 def test_flip_test_keeps_the_detections_of_a_mirror_symmetric_network():
-    class Bright(torch.nn.Module):
+    class Bright(_StandIn):
         # Heatmap logits from the image's brightness per 8 px cell: mirroring commutes with it.
-        def __init__(self):
-            super().__init__()
-            self.config = DetectorNetConfig(output_stride=8)
-            self.num_classes = 2
-
         def forward(self, x):
             cells = torch.nn.functional.avg_pool2d(x.mean(1, keepdim=True), 8)
             heat = torch.cat([cells * 0 - 20.0, 40.0 * cells - 20.0], dim=1)
