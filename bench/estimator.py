@@ -18,7 +18,9 @@ the calibration of the phase-2 distributions, training and inference speed. One 
 - Depth along the ray (RGB only and RGB-D): the mean share of sample weight behind the camera
   (t_z <= 0) and at more than 3 m, the median distance of the heaviest sample from the mode, and the
   share of detections whose weighted median depth lies within the samples' own depth spread (weighted
-  standard deviation) of the mode's depth.
+  standard deviation) of the mode's depth, and the median ratio of the mode's distance from the camera
+  to the truth's (below 1: the modes lie too near, as shrunk coordinates put them; ``Calibration.
+  coordinate_scale``).
 - Rotations (RGB only and RGB-D), medians over detections, up to symmetry: the mode's error against the
   median error its Laplace covariance predicts and the samples' weighted median angle from the mode, and
   the share of right modes inside the 90 % ellipsoid (right by ADD(-S), and by MSSD < 0.1 d as the
@@ -96,6 +98,7 @@ def _depth_and_confidence(dist, T_gt, geom: ConfidenceSet) -> dict:
         "w_far": float(np.sum(w[z > 3.0])),
         "heavy_dist": float(np.linalg.norm(heavy[:3, 3] - dist.mode[:3, 3])),
         "median_agrees": bool(abs(z_med - dist.mode[2, 3]) <= spread),
+        "distance_ratio": float(np.linalg.norm(dist.mode[:3, 3]) / np.linalg.norm(T_gt[:3, 3])),
         "rot_error": float(_rotation_deg(dist.mode[:3, :3], T_gt[None, :3, :3], syms)[0]),
         # the median angle of an isotropic Gaussian rotation of σ per axis is 1.538 σ (Maxwell)
         "rot_core": float(MAXWELL_MEDIAN * np.degrees(np.sqrt(np.trace(dist.covariance[:3, :3]) / 3.0))),
@@ -121,6 +124,9 @@ def _summary(rows: list[dict]) -> dict:
         "w_far": float(np.mean([r["w_far"] for r in rows])) if rows else float("nan"),
         "heavy_dist_median": float(np.median([r["heavy_dist"] for r in rows])) if rows else float("nan"),
         "median_agrees": float(np.mean([r["median_agrees"] for r in rows])) if rows else float("nan"),
+        "distance_ratio_median": (
+            float(np.median([r["distance_ratio"] for r in rows])) if rows else float("nan")
+        ),
         **{
             f"{k}_median": float(np.median([r[k] for r in rows])) if rows else float("nan")
             for k in ("rot_error", "rot_core", "rot_samples")
@@ -251,6 +257,7 @@ def run(args) -> dict:
             "rgb": est2.temperature(False),
             "rgbd": est2.temperature(True),
             "depth_sigma_scale": est2.depth_sigma_scale(),
+            "coordinate_scale": est2.coordinate_scale(),
         },
     }
 
@@ -318,9 +325,10 @@ def report(res: dict, console: Console) -> dict:
     t4.caption = (
         "conf: weight within MSSD < 0.1d of the mode; acc: mode within it of the truth; w z<=0, "
         "w z>3m: mean weight behind the camera, beyond 3 m; heavy: median m from the heaviest "
-        "sample to the mode; median ok: weighted median depth within the depth spread of the mode"
+        "sample to the mode; median ok: weighted median depth within the depth spread of the mode; "
+        "distance: median of the mode's distance from the camera over the truth's"
     )
-    for col in ("input", "n", "ECE", "conf", "acc", "w z<=0", "w z>3m", "heavy", "median ok"):
+    for col in ("input", "n", "ECE", "conf", "acc", "w z<=0", "w z>3m", "heavy", "median ok", "distance"):
         t4.add_column(col, justify="right")
     for name, d in (("RGB", dep["rgb"]), ("RGB-D", dep["rgbd"])):
         if d["n"]:
@@ -334,12 +342,14 @@ def report(res: dict, console: Console) -> dict:
                 f"{d['w_far']:.4f}",
                 f"{d['heavy_dist_median']:.3f}",
                 f"{d['median_agrees']:.3f}",
+                f"{d['distance_ratio_median']:.4f}",
             )
     console.print(t4)
     t5 = Table(
         title="phase-2 rotations: the Laplace core against the samples "
         f"(temperature RGB {res['temperature']['rgb']:g}, RGB-D {res['temperature']['rgbd']:g}, "
-        f"depth sigma x {res['temperature']['depth_sigma_scale']:g})"
+        f"depth sigma x {res['temperature']['depth_sigma_scale']:g}, coordinate scale "
+        f"{res['temperature']['coordinate_scale']:.4f})"
     )
     t5.caption = (
         "medians over detections, degrees, up to symmetry: the mode's error; the median error the "

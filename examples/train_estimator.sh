@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Train EPRO-GDR (phase 1, optionally a second phase-1 cycle, then phase 2), export the inference checkpoint
-# and fit its temperatures on the validation scenes.
+# and fit its coordinate scale and temperatures on the validation scenes.
 #
 #   examples/train_estimator.sh CONFIG DATASET RUN_DIR OUT_CKPT [FINETUNE_CONFIG]
 #
@@ -34,6 +34,7 @@ fi
 "$eprogdr" train --config "$config" --dataset "$dataset" --phase 2 --init "$phase1/last.pt" \
     --out "$run/phase2" $(resume "$run/phase2")
 "$eprogdr" export --checkpoint "$run/phase2/best.pt" --out "$run/phase2/export.pt" --overwrite
-# The temperatures (RGB only, RGB-D) are fitted on the validation scenes phase 2 validated on, with the
-# exported (float16) weights that ship, and carried by the checkpoint (docs/estimator.md).
+# The coordinate scale and the temperatures (RGB only, RGB-D) are fitted on the validation scenes phase 2
+# validated on, with the exported (float16) weights that ship, and carried by the checkpoint
+# (docs/estimator.md).
 "$eprogdr" calibrate --estimator "$run/phase2/export.pt" --dataset "$dataset" --out "$out" --overwrite

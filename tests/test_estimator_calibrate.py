@@ -1,6 +1,6 @@
-"""``eprogdr calibrate``: the temperature grid (RGB-D: temperatures × depth σ scales) is scored by running
-the estimator, the least log-loss wins, and the copy it writes carries the calibration (the source
-checkpoint untouched)."""
+"""``eprogdr calibrate``: the coordinate scale is fitted from the RGB-only modes' distances, the temperature
+grid (RGB-D: temperatures × depth σ scales) is scored by running the estimator, the least log-loss wins,
+and the copy it writes carries the calibration (the source checkpoint untouched)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ from eprogdr.estimator.calibrate import (
     check_depth_sigma_scales,
     check_temperatures,
     checkpoint_validation_scenes,
+    fit_coordinate_scale,
     score_temperatures,
     write_calibrated,
 )
@@ -78,6 +79,42 @@ def test_with_depth_every_temperature_meets_every_depth_sigma_scale(dataset):
     conf = {(s.temperature, s.depth_sigma_scale): s.mean_confidence for s in fit.scores}
     assert conf[0.5, 0.3] > conf[0.5, 1.0] and conf[1.0, 0.3] > conf[1.0, 1.0]
     assert est.options.depth_sigma_scale is None
+
+
+def _median_distance_ratio(estimator, dataset):
+    from eprogdr.bop.dataset import load_rgb
+    from eprogdr.estimator.dataset_predict import ground_truth_detections, ground_truth_instances
+
+    ratios = []
+    for rec in dataset.scene("test", 0).images.values():
+        dets = ground_truth_detections(rec, estimator.obj_ids)
+        for d, g in zip(
+            estimator.predict(load_rgb(rec), rec.camera.K, dets),
+            ground_truth_instances(rec, estimator.obj_ids),
+            strict=True,
+        ):
+            if d is not None:
+                ratios.append(np.linalg.norm(d.mode[:3, 3]) / np.linalg.norm(g.T_cam_obj[:3, 3]))
+    return float(np.median(ratios)), len(ratios)
+
+
+def test_the_coordinate_scale_puts_the_median_mode_at_the_truths_distance(dataset):
+    # fitted with the coordinates as predicted, whatever the estimator's own scale; predicting again at
+    # the fitted scale puts the median RGB-only mode at the truth's distance (the demo objects' boxes are
+    # centred on their origins, so the translations scale exactly: one pass fits it)
+    opts = EstimatorOptions(num_samples=16, coordinate_scale=1.5)
+    est = Estimator.from_checkpoint(DEMO, device="cpu", options=opts)
+    fit = fit_coordinate_scale(est, dataset, "test", [0])
+    assert est.options.coordinate_scale == 1.5  # the fit ran on a copy
+    est.options = EstimatorOptions(num_samples=16, coordinate_scale=1.0)
+    before, n = _median_distance_ratio(est, dataset)
+    assert fit.n == n and fit.median_ratio == pytest.approx(before, rel=1e-6)
+    assert fit.scale == pytest.approx(1.0 / before) and fit.in_range
+    est.options = EstimatorOptions(num_samples=16, coordinate_scale=fit.scale)
+    after, _ = _median_distance_ratio(est, dataset)
+    assert after == pytest.approx(1.0, abs=2e-3)
+    with pytest.raises(InputError, match="expected scenes"):
+        fit_coordinate_scale(est, dataset, "test", [9])
 
 
 def _fit(losses, inside=(0.8, 0.85, 0.9), scales=(1.0, 1.0, 1.0), inside_add_s=(0.1, 0.1, 0.1)):
@@ -174,7 +211,10 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
     assert cal.temperature_rgb in (0.5, 2.0) and cal.temperature_rgbd in (0.5, 2.0)
     assert cal.depth_sigma_scale in (0.5, 1.0)
     line = f"temperature RGB {cal.temperature_rgb:g}, RGB-D {cal.temperature_rgbd:g}, depth sigma x "
-    assert f"{line}{cal.depth_sigma_scale:g}" in r.output
+    assert f"{line}{cal.depth_sigma_scale:g}, coordinate scale 1.0000" in r.output
+    # a few training steps leave the coordinates beyond any scale's reach: said, and the checkpoint's kept
+    assert cal.coordinate_scale == 1.0
+    assert "outside [0.5, 2], so not applied" in r.output and "the checkpoint's 1 is kept" in r.output
     # a two-value grid's best is always one of its ends
     assert "the best temperature or depth sigma scale is at the grid's end" in r.output
     r = runner.invoke(app, args)
@@ -186,6 +226,23 @@ def test_the_command_fits_writes_and_refuses_to_overwrite(tiny_multiview_dataset
     assert "RGB-D: temperature fit" not in r.output
     assert read_estimator_checkpoint(out2).calibration.temperature_rgbd == 1.0
     assert read_estimator_checkpoint(out2).calibration.depth_sigma_scale == 1.0
+    out4 = tmp_path / "unscaled.pt"
+    r = runner.invoke(app, [*args[:-1], str(out4), "--no-depth", "--no-coordinate-scale"])
+    assert r.exit_code == 0, r.output
+    assert "the median RGB-only mode" not in r.output
+    # the demo network's coordinates are within reach: the fitted scale is written and printed (on a
+    # dataset with all six of its objects' models)
+    from eprogdr.synth import SynthConfig, generate_dataset
+
+    six = SynthConfig(split="test", n_scenes=1, views=2, width=160, height=120, seed=1)
+    six = generate_dataset(tmp_path / "six", six, show_progress=False)
+    out3 = tmp_path / "scaled.pt"
+    demo = ["calibrate", "--estimator", "demo", "--dataset", str(six), "--split", "test", "--scenes", "0"]
+    demo += ["--temperatures", "0.5,1", "--samples", "16", "--no-depth", "--out", str(out3)]
+    r = runner.invoke(app, demo, terminal_width=200)
+    assert r.exit_code == 0, r.output
+    scale = read_estimator_checkpoint(out3).calibration.coordinate_scale
+    assert scale != 1.0 and f"coordinate scale {scale:.4f}: the median RGB-only mode lay at" in r.output
 
 
 @pytest.mark.parametrize(

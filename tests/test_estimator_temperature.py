@@ -1,5 +1,6 @@
-"""The temperatures and the depth σ scale a checkpoint carries: checked once, read by the estimator for
-RGB-only and for RGB-D inference, overridden by ``EstimatorOptions``, kept by an export."""
+"""The temperatures, the depth σ scale and the coordinate scale a checkpoint carries: checked once, read by
+the estimator for RGB-only and for RGB-D inference, overridden by ``EstimatorOptions``, kept by an
+export."""
 
 from __future__ import annotations
 
@@ -35,6 +36,12 @@ def test_a_calibration_is_two_checked_temperatures_and_a_depth_sigma_scale():
     for bad in (0.0, 1e-3, 1e3):
         with pytest.raises(InputError, match="depth_sigma_scale"):
             EstimatorOptions(depth_sigma_scale=bad)
+    assert Calibration(coordinate_scale=1.03).coordinate_scale == 1.03
+    for bad in (0.0, 0.49, 2.01, float("nan"), True, "1"):
+        with pytest.raises(InputError, match="coordinate_scale"):
+            Calibration(coordinate_scale=bad)
+        with pytest.raises(InputError, match="coordinate_scale"):
+            EstimatorOptions(coordinate_scale=bad)
 
 
 def test_the_estimator_takes_the_checkpoints_temperature_per_input(calibrated):
@@ -68,6 +75,30 @@ def test_the_checkpoints_temperature_is_the_distribution_it_samples(calibrated, 
         np.testing.assert_allclose(a.mode, b.mode, atol=1e-5)
         np.testing.assert_allclose(a.covariance, 0.5 * b.covariance, rtol=1e-3)
         np.testing.assert_allclose(a.log_weights, c.log_weights)
+
+
+def test_the_coordinate_scale_moves_the_pose_along_its_ray_by_that_factor(tiny_multiview_dataset):
+    # The demo objects' boxes are centred on their origins: coordinates scaled by s about the centre are
+    # the same image under the translation scaled by s, so the mode keeps its rotation and its distance
+    # grows by s exactly (up to the solver's tolerance); RGB-only and RGB-D alike take the scaled points.
+    ds = BopDataset(tiny_multiview_dataset)
+    rec = ds.image("test", 0, 0)
+    img, dets = load_rgb(rec), ground_truth_detections(rec)
+    modes = {}
+    for s in (1.0, 1.1):
+        est = Estimator.from_checkpoint(
+            DEMO, device="cpu", options=EstimatorOptions(num_samples=32, coordinate_scale=s)
+        )
+        assert est.coordinate_scale() == s
+        modes[s] = [d.mode if d is not None else None for d in est.predict(img, rec.camera.K, dets)]
+        out, _, _ = est.forward(img, rec.camera.K, dets)
+        modes[s, "x3d"] = out.x3d.numpy()
+    np.testing.assert_allclose(modes[1.1, "x3d"], 1.1 * modes[1.0, "x3d"], rtol=1e-5, atol=1e-7)
+    pairs = [(a, b) for a, b in zip(modes[1.0], modes[1.1], strict=True) if a is not None and b is not None]
+    assert pairs
+    for a, b in pairs:
+        np.testing.assert_allclose(b[:3, :3], a[:3, :3], atol=2e-3)
+        np.testing.assert_allclose(b[:3, 3], 1.1 * a[:3, 3], rtol=2e-3)
 
 
 def test_an_export_keeps_the_calibration(calibrated, tmp_path):
@@ -121,6 +152,7 @@ def test_the_depth_sigma_scale_multiplies_the_measured_sigma(calibrated, tiny_mu
         ({"temperature_rgb": 0.0}, "calibration.temperature_rgb"),
         ({"temperature_rgbd": "hot"}, "calibration.temperature_rgbd"),
         ({"depth_sigma_scale": 0.0}, "calibration.depth_sigma_scale"),
+        ({"coordinate_scale": 3.0}, "calibration.coordinate_scale"),
         ({"temperature": 0.5}, "calibration"),  # an unknown key: the message names it and the right ones
         ([0.5, 0.5], "calibration"),
     ],

@@ -1,4 +1,15 @@
-"""Fit an estimator checkpoint's temperatures on validation scenes and write them into a copy of it.
+"""Fit an estimator checkpoint's coordinate scale and temperatures on validation scenes and write them into
+a copy of it.
+
+First the coordinate scale (``fit_coordinate_scale``): the estimator predicts every ground-truth box of
+the validation images from RGB alone, with the coordinates as the network predicts them, and the scale
+is the inverse of the median ratio of the mode's distance from the camera to the truth's. Scaling the
+coordinates about their box's centre scales the pose's translation by the same factor when the box is
+centred on the model origin (``eprogdr.estimator.temperature``), so one pass fits it; the median, since
+a few modes far off along their rays would pull a mean. RGB alone, because there the coordinates alone
+fix the distance; with depth the measurement does. The temperatures are then fitted at that scale. A
+scale outside [0.5, 2] is not applied (the command says so and keeps the checkpoint's): coordinates
+that far off, a network early in its training, need more training, not a scale.
 
 For each temperature of a grid the estimator predicts every ground-truth box of the validation images
 (RGB only, and again with the depth images, there for each pair of a temperature and a scale of the depth
@@ -18,8 +29,9 @@ beyond it.
 The floor once counted the ADD(-S)-right modes, for the multi-view layer's sake: its per-view agreement
 test measures each view against its own covariance, and on one tuning split the sharper RGB-D
 distributions that the MSSD floor allows fused worse. Measured again on two tuning splits with the
-flip-tested detector's boxes, they fuse as well as the broader ones (``docs/model_card_estimator.md``),
-so the distribution is fitted for what it says on its own: its confidence, and the right modes by that
+flip-tested detector's boxes, they lose on one split and gain on the other, 0.015 AR in all over four
+fused cells, within what a small change of the inputs moves them (``docs/model_card_estimator.md``), so
+the distribution is fitted for what it says on its own: its confidence, and the right modes by that
 confidence's measure.
 
 Why RGB-D may take two numbers: the temperature weighs the image term, the depth σ scale the depth
@@ -55,7 +67,13 @@ from eprogdr.estimator.dataset_predict import (
     ground_truth_detections,
     ground_truth_instances,
 )
-from eprogdr.estimator.temperature import Calibration, check_depth_sigma_scale, check_temperature
+from eprogdr.estimator.temperature import (
+    MAX_COORDINATE_SCALE,
+    MIN_COORDINATE_SCALE,
+    Calibration,
+    check_depth_sigma_scale,
+    check_temperature,
+)
 from eprogdr.metrics.calibration import (
     add_s_right,
     confidence_sets,
@@ -189,6 +207,65 @@ def checkpoint_validation_scenes(
             field="--scenes",
         )
     return split, held_out_scenes(dataset, split, n)[1]
+
+
+@dataclass(frozen=True)
+class CoordinateScaleFit:
+    """The coordinate scale fitted on the validation detections. n: the RGB-only modes it is fitted on;
+    median_ratio: their median distance from the camera over the truth's, with the coordinates as
+    predicted."""
+
+    n: int
+    median_ratio: float
+
+    @property
+    def scale(self) -> float:
+        """The inverse of the median ratio (``Calibration.coordinate_scale`` when :attr:`in_range`)."""
+        return 1.0 / self.median_ratio
+
+    @property
+    def in_range(self) -> bool:
+        """The scale lies in [0.5, 2]; beyond, the coordinates are too far off for a scale to mend (they
+        need training), and ``eprogdr calibrate`` keeps the checkpoint's."""
+        return MIN_COORDINATE_SCALE <= self.scale <= MAX_COORDINATE_SCALE
+
+
+def fit_coordinate_scale(
+    estimator,
+    dataset: BopDataset,
+    split: str,
+    scene_ids: Sequence[int],
+    *,
+    on_image: Callable[[int, int], None] | None = None,
+) -> CoordinateScaleFit:
+    """Fit ``Calibration.coordinate_scale`` on the ground-truth boxes of the scenes ``scene_ids`` of
+    ``split`` (module docstring): RGB only, on a copy of ``estimator`` whose coordinates are taken as
+    predicted (``options.coordinate_scale`` 1). InputError where no detection gives a valid pose."""
+    check_scenes(dataset, split, scene_ids)
+    est = copy.copy(estimator)
+    est.options = dataclasses.replace(estimator.options, coordinate_scale=1.0)
+    records = [r for s in scene_ids for r in dataset.scene(split, s).images.values()]
+    ratios: list[float] = []
+    for k, rec in enumerate(records):
+        dets = ground_truth_detections(rec, estimator.obj_ids)
+        gts = ground_truth_instances(rec, estimator.obj_ids)
+        if dets:
+            dists = est.predict(load_rgb(rec), rec.camera.K, dets, image_path=rec.rgb_path)
+            for dist, g in zip(dists, gts, strict=True):
+                if dist is not None:
+                    ratios.append(
+                        float(np.linalg.norm(dist.mode[:3, 3]) / np.linalg.norm(g.T_cam_obj[:3, 3]))
+                    )
+        if on_image is not None:
+            on_image(k + 1, len(records))
+    if not ratios:
+        raise InputError(
+            f"the scenes {list(scene_ids)} of split {split!r} gave no detection to fit the coordinate scale "
+            f"on (a ground truth of the checkpoint's objects with visib_fract >= {GT_MIN_VISIB_FRACT} whose "
+            "correspondences give a valid pose)",
+            path=dataset.split_dir(split),
+        )
+    return CoordinateScaleFit(len(ratios), float(np.median(ratios)))
 
 
 def score_temperatures(

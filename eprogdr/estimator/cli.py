@@ -179,13 +179,20 @@ def calibrate_command(
         "the checkpoint's).",
         metavar="",
     ),
+    coordinate_scale: bool = typer.Option(
+        True,
+        "--coordinate-scale/--no-coordinate-scale",
+        help="Fit the scale of the object coordinates first, from the RGB-only modes' distance against the "
+        "truth's (without, or where the fit lies outside 0.5-2: the checkpoint's is kept).",
+        metavar="",
+    ),
     samples: int = typer.Option(512, "--samples", help="Pose samples per detection (AMIS)."),
     out: Path = typer.Option(..., "--out", help="Calibrated checkpoint to write (.pt)."),
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if available)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file.", metavar=""),
 ) -> None:
-    """Fit the estimator's temperatures (RGB-only and RGB-D) and its depth sigma scale on validation scenes
-    and write a copy of the checkpoint that carries them."""
+    """Fit the estimator's coordinate scale, its temperatures (RGB-only and RGB-D) and its depth sigma scale
+    on validation scenes and write a copy of the checkpoint that carries them."""
     from dataclasses import replace
 
     from rich.table import Table
@@ -199,6 +206,7 @@ def calibrate_command(
         check_scenes,
         check_temperatures,
         checkpoint_validation_scenes,
+        fit_coordinate_scale,
         score_temperatures,
         write_calibrated,
     )
@@ -229,6 +237,18 @@ def calibrate_command(
         est.check_models(models, ds.models_dir)
         fits = {}
         with progress_bar("calibrate", console, disable=not console.is_terminal) as progress:
+            scale_fit = None
+            if coordinate_scale:
+                task = progress.add_task("coordinates", total=None)
+                scale_fit = fit_coordinate_scale(
+                    est,
+                    ds,
+                    split,
+                    scene_ids,
+                    on_image=lambda k, n, task=task: progress.update(task, completed=k, total=n),
+                )
+                if scale_fit.in_range:
+                    est.calibration = replace(est.calibration, coordinate_scale=scale_fit.scale)
             for with_depth in (False, True) if depth else (False,):
                 task = progress.add_task("RGB-D" if with_depth else "RGB", total=None)
                 fits[with_depth] = score_temperatures(
@@ -248,6 +268,20 @@ def calibrate_command(
                 calibration, temperature_rgbd=best.temperature, depth_sigma_scale=best.depth_sigma_scale
             )
         write_calibrated(src, out, calibration)
+    if scale_fit is not None:
+        console.print(
+            f"coordinate scale {scale_fit.scale:.4f}: the median RGB-only mode lay at "
+            f"{scale_fit.median_ratio:.4f} times the truth's distance ({scale_fit.n} detections)"
+            + (
+                ""
+                if scale_fit.in_range
+                else "; outside [0.5, 2], so not applied: coordinates that far off need training, not a "
+                f"scale (the checkpoint's {calibration.coordinate_scale:g} is kept)"
+            ),
+            style=None if scale_fit.in_range else "yellow",
+            markup=False,
+            highlight=False,
+        )
     for fit in fits.values():
         name = "RGB-D" if fit.with_depth else "RGB"
         table = Table(title=f"{name}: temperature fit on scenes {list(scene_ids)} of {split!r}")
@@ -286,7 +320,8 @@ def calibrate_command(
             )
     console.print(
         f"temperature RGB {calibration.temperature_rgb:g}, RGB-D {calibration.temperature_rgbd:g}, "
-        f"depth sigma x {calibration.depth_sigma_scale:g} ({fits[False].scores[0].n} detections) -> {out}",
+        f"depth sigma x {calibration.depth_sigma_scale:g}, coordinate scale "
+        f"{calibration.coordinate_scale:.4f} ({fits[False].scores[0].n} detections) -> {out}",
         markup=False,
         highlight=False,
     )

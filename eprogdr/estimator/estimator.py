@@ -39,7 +39,12 @@ from eprogdr.devices import resolve_device
 from eprogdr.distribution import DetectionDistribution, PoseDistribution
 from eprogdr.errors import InputError
 from eprogdr.estimator.depth_refine import depth_refine_translation
-from eprogdr.estimator.temperature import Calibration, check_depth_sigma_scale, check_temperature
+from eprogdr.estimator.temperature import (
+    Calibration,
+    check_coordinate_scale,
+    check_depth_sigma_scale,
+    check_temperature,
+)
 from eprogdr.geometry import check_intrinsics
 from eprogdr.net.model import EProGDR, NetworkOutput
 from eprogdr.pnp.config import PnPConfig, solver_options
@@ -79,6 +84,9 @@ class EstimatorOptions:
     solver's damping εI, negligible against a trained network's weights); with depth the image term is
     weighed against the depth term by it. ``bench/estimator.py --temperature`` measures what it does to
     the mode's confidence (ECE) and to the ellipsoids (``docs/model_card_estimator.md``).
+    coordinate_scale: the factor on the predicted object coordinates about their box's centre, which
+    undoes the regression's shrinkage (``eprogdr.estimator.temperature``); None (the default) takes the
+    checkpoint's (``eprogdr calibrate`` fits it; 1 where it has none).
     on_invalid: a detection whose correspondences give no valid pose (e.g. every point behind the camera)
     gets ``None`` in its place (``"none"``) or raises an ``InputError`` naming it (``"raise"``).
     """
@@ -93,6 +101,7 @@ class EstimatorOptions:
     seed: int = 0
     temperature: float | None = None
     depth_sigma_scale: float | None = None
+    coordinate_scale: float | None = None
     on_invalid: Literal["none", "raise"] = "none"
 
     def __post_init__(self) -> None:
@@ -112,6 +121,8 @@ class EstimatorOptions:
             check_temperature(self.temperature, "temperature")
         if self.depth_sigma_scale is not None:
             check_depth_sigma_scale(self.depth_sigma_scale, "depth_sigma_scale")
+        if self.coordinate_scale is not None:
+            check_coordinate_scale(self.coordinate_scale, "coordinate_scale")
         if self.on_invalid not in ("none", "raise"):
             raise InputError(f"expected 'none' or 'raise', got {self.on_invalid!r}", field="on_invalid")
 
@@ -144,7 +155,8 @@ class Estimator:
         calibration: Calibration = Calibration(),
     ):
         """pnp: the EPro-PnP cost the network was trained under (the checkpoint's; ``PnPConfig``).
-        calibration: the checkpoint's temperatures and depth σ scale (the options' None takes them)."""
+        calibration: the checkpoint's temperatures, depth σ scale and coordinate scale (the options' None
+        takes them)."""
         device = resolve_device(device)
         self.model = model.eval().to(device)
         self.obj_ids = tuple(int(o) for o in obj_ids)
@@ -313,13 +325,20 @@ class Estimator:
             return float(self.options.depth_sigma_scale)
         return self.calibration.depth_sigma_scale
 
+    def coordinate_scale(self) -> float:
+        """The factor on the predicted object coordinates: ``options.coordinate_scale``, else the
+        checkpoint's."""
+        if self.options.coordinate_scale is not None:
+            return float(self.options.coordinate_scale)
+        return self.calibration.coordinate_scale
+
     @torch.no_grad()
     def forward(
         self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection], *, with_depth: bool = False
     ):
         """Network outputs and crops for the detections of one image (validated); ``w2d`` carries the
         temperature of RGB-only inference (``with_depth``: of RGB-D; :meth:`temperature`), so every
-        density computed from it agrees."""
+        density computed from it agrees, and ``x3d`` the :meth:`coordinate_scale`."""
         H, W = image.shape[:2]
         self.check_detections(detections, (W, H))
         crops, items = [], []
@@ -341,6 +360,11 @@ class Estimator:
             # The cost is quadratic in w2d and EPro-PnP's Huber threshold is proportional to it, so
             # w2d / √T divides the whole cost by T: exactly exp(−cost / T), the mode unchanged.
             out = replace(out, w2d=out.w2d / math.sqrt(temperature))
+        scale = self.coordinate_scale()
+        if scale != 1.0:
+            m = self.model
+            centre = (m.bbox_min + 0.5 * m.bbox_size)[batch["class_index"]][:, None]  # (B, 1, 3)
+            out = replace(out, x3d=centre + (out.x3d - centre) * scale)
         return out, batch, crops
 
     def predict(
