@@ -55,6 +55,7 @@ from eprogdr.metrics.calibration import (
     ConfidenceSet,
     closest_symmetric,
     confidence_sets,
+    distance_ratio,
     ellipsoid_distance2,
     expected_calibration_error,
     inside_ellipsoid,
@@ -98,7 +99,7 @@ def _depth_and_confidence(dist, T_gt, geom: ConfidenceSet) -> dict:
         "w_far": float(np.sum(w[z > 3.0])),
         "heavy_dist": float(np.linalg.norm(heavy[:3, 3] - dist.mode[:3, 3])),
         "median_agrees": bool(abs(z_med - dist.mode[2, 3]) <= spread),
-        "distance_ratio": float(np.linalg.norm(dist.mode[:3, 3]) / np.linalg.norm(T_gt[:3, 3])),
+        "distance_ratio": distance_ratio(dist.mode, T_gt),
         "rot_error": float(_rotation_deg(dist.mode[:3, :3], T_gt[None, :3, :3], syms)[0]),
         # the median angle of an isotropic Gaussian rotation of σ per axis is 1.538 σ (Maxwell)
         "rot_core": float(MAXWELL_MEDIAN * np.degrees(np.sqrt(np.trace(dist.covariance[:3, :3]) / 3.0))),

@@ -13,6 +13,7 @@ from eprogdr.metrics.calibration import (
     CONFIDENCE_POINTS,
     add_s_right,
     confidence_sets,
+    distance_ratio,
     ellipsoid_distance2,
     expected_calibration_error,
     inside_ellipsoid,
@@ -123,3 +124,13 @@ def test_add_s_right_is_adi_for_a_symmetric_object_and_add_otherwise(geoms):
     assert add_s_right(mode, mode @ quarter, geoms[5])  # the bottle turned about its axis: the same
     assert add_s_right(mode, mode @ _pose(t=(0.05 * geoms[1].diameter, 0, 0)), geoms[1])
     assert not add_s_right(mode, mode @ _pose(rotvec=(0, 0, np.pi / 2), t=(0, 0, 0)), geoms[1])
+
+
+def test_the_distance_ratio_is_the_modes_distance_from_the_camera_over_the_truths():
+    # along the truth's ray or off it, only the distances count; the rotations do not
+    gt, mode = np.eye(4), np.eye(4)
+    gt[:3, 3] = (0.0, 0.0, 0.8)
+    mode[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    mode[:3, 3] = (0.3, 0.0, 0.4)  # 0.5 m from the camera
+    assert distance_ratio(mode, gt) == pytest.approx(0.625)
+    assert distance_ratio(gt, gt) == 1.0

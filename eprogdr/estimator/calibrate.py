@@ -77,6 +77,7 @@ from eprogdr.estimator.temperature import (
 from eprogdr.metrics.calibration import (
     add_s_right,
     confidence_sets,
+    distance_ratio,
     ellipsoid_distance2,
     expected_calibration_error,
     inside_ellipsoid,
@@ -209,6 +210,18 @@ def checkpoint_validation_scenes(
     return split, held_out_scenes(dataset, split, n)[1]
 
 
+def _ground_truth_boxes(estimator, dataset: BopDataset, split: str, scene_ids: Sequence[int], on_image):
+    """(record, ground-truth detections, their instances in order) of every image of the scenes that has
+    a box of the estimator's objects; ``on_image(done, total)`` after each image, boxes or none."""
+    records = [r for s in scene_ids for r in dataset.scene(split, s).images.values()]
+    for k, rec in enumerate(records):
+        dets = ground_truth_detections(rec, estimator.obj_ids)
+        if dets:
+            yield rec, dets, ground_truth_instances(rec, estimator.obj_ids)
+        if on_image is not None:
+            on_image(k + 1, len(records))
+
+
 @dataclass(frozen=True)
 class CoordinateScaleFit:
     """The coordinate scale fitted on the validation detections. n: the RGB-only modes it is fitted on;
@@ -244,20 +257,11 @@ def fit_coordinate_scale(
     check_scenes(dataset, split, scene_ids)
     est = copy.copy(estimator)
     est.options = dataclasses.replace(estimator.options, coordinate_scale=1.0)
-    records = [r for s in scene_ids for r in dataset.scene(split, s).images.values()]
     ratios: list[float] = []
-    for k, rec in enumerate(records):
-        dets = ground_truth_detections(rec, estimator.obj_ids)
-        gts = ground_truth_instances(rec, estimator.obj_ids)
-        if dets:
-            dists = est.predict(load_rgb(rec), rec.camera.K, dets, image_path=rec.rgb_path)
-            for dist, g in zip(dists, gts, strict=True):
-                if dist is not None:
-                    ratios.append(
-                        float(np.linalg.norm(dist.mode[:3, 3]) / np.linalg.norm(g.T_cam_obj[:3, 3]))
-                    )
-        if on_image is not None:
-            on_image(k + 1, len(records))
+    for rec, dets, gts in _ground_truth_boxes(estimator, dataset, split, scene_ids, on_image):
+        dists = est.predict(load_rgb(rec), rec.camera.K, dets, image_path=rec.rgb_path)
+        pairs = zip(dists, gts, strict=True)
+        ratios += [distance_ratio(d.mode, g.T_cam_obj) for d, g in pairs if d is not None]
     if not ratios:
         raise InputError(
             f"the scenes {list(scene_ids)} of split {split!r} gave no detection to fit the coordinate scale "
@@ -297,38 +301,32 @@ def score_temperatures(
         est = copy.copy(estimator)
         est.options = dataclasses.replace(estimator.options, temperature=t, depth_sigma_scale=s)
         ests.append(est)
-    records = [r for s in scene_ids for r in dataset.scene(split, s).images.values()]
     confidence: list[list[float]] = [[] for _ in grid]
     correct: list[list[bool]] = [[] for _ in grid]
     distance2: list[list[float]] = [[] for _ in grid]
     add_right: list[list[bool]] = [[] for _ in grid]
-    for k, rec in enumerate(records):
-        dets = ground_truth_detections(rec, estimator.obj_ids)
-        gts = ground_truth_instances(rec, estimator.obj_ids)  # the instances of the boxes, in order
-        if dets:
-            image = load_rgb(rec)
-            depth = None
-            if with_depth:
-                if rec.depth_path is None:
-                    raise InputError(
-                        f"scene {rec.scene_id} im_id {rec.im_id} has no depth image: RGB-D calibration needs "
-                        "one for every validation image",
-                        path=dataset.scene_dir(split, rec.scene_id),
-                        field="depth",
-                    )
-                depth = load_depth(rec)
-            for i, est in enumerate(ests):
-                dists = est.predict(image, rec.camera.K, dets, depth, image_path=rec.rgb_path)
-                for dist, g in zip(dists, gts, strict=True):
-                    if dist is None:
-                        continue
-                    geom = geoms[g.obj_id]
-                    confidence[i].append(mode_confidence(dist.samples, dist.log_weights, dist.mode, geom))
-                    correct[i].append(mode_correct(dist.mode, g.T_cam_obj, geom))
-                    distance2[i].append(ellipsoid_distance2(dist.mode, dist.covariance, g.T_cam_obj, geom))
-                    add_right[i].append(add_s_right(dist.mode, g.T_cam_obj, geom))
-        if on_image is not None:
-            on_image(k + 1, len(records))
+    for rec, dets, gts in _ground_truth_boxes(estimator, dataset, split, scene_ids, on_image):
+        image = load_rgb(rec)
+        depth = None
+        if with_depth:
+            if rec.depth_path is None:
+                raise InputError(
+                    f"scene {rec.scene_id} im_id {rec.im_id} has no depth image: RGB-D calibration needs "
+                    "one for every validation image",
+                    path=dataset.scene_dir(split, rec.scene_id),
+                    field="depth",
+                )
+            depth = load_depth(rec)
+        for i, est in enumerate(ests):
+            dists = est.predict(image, rec.camera.K, dets, depth, image_path=rec.rgb_path)
+            for dist, g in zip(dists, gts, strict=True):
+                if dist is None:
+                    continue
+                geom = geoms[g.obj_id]
+                confidence[i].append(mode_confidence(dist.samples, dist.log_weights, dist.mode, geom))
+                correct[i].append(mode_correct(dist.mode, g.T_cam_obj, geom))
+                distance2[i].append(ellipsoid_distance2(dist.mode, dist.covariance, g.T_cam_obj, geom))
+                add_right[i].append(add_s_right(dist.mode, g.T_cam_obj, geom))
     scores = []
     for (t, scale), conf, right, d2, near in zip(
         grid, confidence, correct, distance2, add_right, strict=True

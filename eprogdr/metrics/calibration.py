@@ -108,6 +108,12 @@ def mode_correct(mode: np.ndarray, T_gt: np.ndarray, geom: ConfidenceSet) -> boo
     return bool(mssd(mode, T_gt, geom.points, geom.symmetries) < RIGHT_FRACTION * geom.diameter)
 
 
+def distance_ratio(mode: np.ndarray, T_gt: np.ndarray) -> float:
+    """The mode's (4, 4) distance from the camera over the ground truth's (below 1: too near; the
+    coordinate scale's measure, ``eprogdr.estimator.calibrate.fit_coordinate_scale``)."""
+    return float(np.linalg.norm(mode[:3, 3]) / np.linalg.norm(T_gt[:3, 3]))
+
+
 def add_s_right(mode: np.ndarray, T_gt: np.ndarray, geom: ConfidenceSet) -> bool:
     """Whether ``mode`` (4, 4) is right by ADD(-S) < 0.1 d (ADI for an object with symmetries, ADD
     otherwise), the looser measure the ellipsoid is scored on: a mode a view should agree on."""
